@@ -1,0 +1,391 @@
+"""The ``fabplace`` command: one subcommand per stage.
+
+Every subcommand is a function ``cmd_<name>(args) -> int``; :func:`main` takes ``argv`` so
+tests call it in-process.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from . import __version__
+
+logger = logging.getLogger("fabplace.cli")
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
+
+
+def _list_images(paths) -> list[Path]:
+    """Files given directly, or the images in given folders (sorted names = capture order)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            if (p / "dataset.json").exists():
+                from .datasets import load_dataset
+
+                ds = load_dataset(p)
+                out.extend(ds.map_images)
+                if ds.kind == "traverses":
+                    out.extend(ds.query_images)
+            else:
+                found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+                if not found:
+                    raise SystemExit(f"fabplace: no images in {p}")
+                out.extend(found)
+        elif p.exists():
+            out.append(p)
+        else:
+            raise SystemExit(f"fabplace: {p}: no such file or folder")
+    return out
+
+
+def _training_images(paths, frames: str | None) -> list[Path]:
+    images = _list_images(paths)
+    if frames:
+        a, _, b = frames.partition(":")
+        images = images[int(a or 0): int(b) if b else None]
+    return images
+
+
+def _config(args) -> dict:
+    from .config import resolve_config
+
+    overrides = list(getattr(args, "set", None) or [])
+    cfg = resolve_config(overrides)
+    if getattr(args, "tolerance", None) is not None:
+        cfg["evaluation"]["match_tolerance_frames"] = args.tolerance
+    if getattr(args, "window", None) is not None:
+        cfg["loop_closure"]["window"] = args.window
+    if getattr(args, "no_geometric", False):
+        cfg["loop_closure"]["geometric_verification"] = False
+    if getattr(args, "new_place", None):
+        cfg["fabmap"]["new_place"] = args.new_place
+    return cfg
+
+
+def _models(args):
+    from .training import load_models, train_models
+
+    if getattr(args, "train", None):
+        images = _training_images(args.train, getattr(args, "train_frames", None))
+        logger.info("training models on %d images", len(images))
+        return train_models(images, extractor=args.extractor, n_words=args.n_words,
+                            random_state=args.seed, progress=not args.quiet)
+    return load_models(getattr(args, "models", None) or None, getattr(args, "models_name", "default"))
+
+
+# ---------------------------------------------------------------------------- commands
+def cmd_features(args) -> int:
+    from .features import make_extractor
+    from .images import read_image
+    from .io import save_npz
+    from .progress import progress_bar
+
+    ext = make_extractor(args.extractor)
+    images = _list_images(args.images)
+    counts, kps, descs = [], [], []
+    for p in progress_bar(images, enabled=not args.quiet, desc="features"):
+        f = ext.extract(read_image(p))
+        counts.append(f.n)
+        kps.append(f.keypoints)
+        descs.append(f.descriptors)
+    if args.out:
+        offsets = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
+        save_npz(args.out, "features", {
+            "offsets": offsets,
+            "keypoints": np.concatenate(kps) if kps else np.zeros((0, 4), np.float32),
+            "descriptors": np.concatenate(descs) if descs else np.zeros((0, ext.descriptor_size), ext.descriptor_dtype),
+        }, format_version=1, params={"extractor": ext.name, "extractor_params": ext.get_params(),
+                                     "images": [str(p) for p in images]})
+    print(f"{len(images)} images, {int(np.sum(counts))} {ext.name} features "
+          f"(median {int(np.median(counts)) if counts else 0} per image)")
+    if args.out:
+        print(f"wrote {args.out}")
+    return 0
+
+
+def cmd_train(args) -> int:
+    from .training import save_models, train_models
+
+    images = _training_images(args.images, args.frames)
+    t0 = time.perf_counter()
+    models = train_models(images, extractor=args.extractor, n_words=args.n_words,
+                          random_state=args.seed, progress=not args.quiet)
+    paths = save_models(models, args.out, args.name, params={
+        "images": [str(p) for p in images], "extractor": args.extractor, "n_words": args.n_words,
+        "seed": args.seed})
+    print(f"trained {args.n_words}-word {args.extractor} vocabulary and Chow-Liu tree on "
+          f"{len(images)} images in {time.perf_counter() - t0:.1f} s")
+    for p in paths:
+        print(f"wrote {p}")
+    return 0
+
+
+def cmd_vocab(args) -> int:
+    from .encoder import ObservationEncoder
+    from .features import make_extractor
+    from .images import read_image
+    from .progress import progress_bar
+    from .vocabulary import Vocabulary
+
+    images = _training_images(args.images, args.frames)
+    ext = make_extractor(args.extractor)
+    descs = [ext.extract(read_image(p)).descriptors for p in progress_bar(images, enabled=not args.quiet, desc="features")]
+    t0 = time.perf_counter()
+    vocab = Vocabulary(args.n_words, random_state=args.seed).fit([d for d in descs if len(d)])
+    path = ObservationEncoder(ext, vocab).save(args.out)
+    print(f"{args.n_words}-word {ext.name} vocabulary from {len(images)} images in "
+          f"{time.perf_counter() - t0:.1f} s; wrote {path}")
+    return 0
+
+
+def cmd_tree(args) -> int:
+    from .chow_liu import ChowLiuTree
+    from .encoder import ObservationEncoder
+    from .io import save_observations
+
+    encoder = ObservationEncoder.load(args.encoder)
+    images = _training_images(args.images, args.frames)
+    X, _ = encoder.encode_many(images, progress=not args.quiet)
+    t0 = time.perf_counter()
+    tree = ChowLiuTree().fit(X)
+    path = tree.save(args.out)
+    print(f"Chow-Liu tree over {X.shape[1]} bits from {X.shape[0]} images in "
+          f"{time.perf_counter() - t0:.1f} s; wrote {path}")
+    if args.observations_out:
+        print(f"wrote {save_observations(args.observations_out, X, params={'images': [str(p) for p in images]})}")
+    return 0
+
+
+def cmd_run(args) -> int:
+    from .evaluation.protocol import build_detector, build_fabmap, run_sequence
+    from .evaluation.report import write_csv
+
+    cfg = _config(args)
+    models = _models(args)
+    images = _list_images([args.images])
+    obs, feats = models.encoder.encode_many(images, progress=not args.quiet, desc="encoding")
+    fabmap = build_fabmap(models.tree, cfg, models.training_observations)
+    detector = build_detector(fabmap, cfg)
+    results = run_sequence(detector, obs, feats if cfg["loop_closure"]["geometric_verification"] else None,
+                           progress=not args.quiet)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    write_csv(out / "detections.csv", [
+        {"frame": r.frame, "image": images[r.frame].name, "best_frame": r.best_frame,
+         "best_image": images[r.best_frame].name if r.best_frame >= 0 else "",
+         "probability": r.probability, "new_place_probability": r.new_place_probability,
+         "log_odds": r.log_odds, "accepted": r.accepted} for r in results])
+    # frames still inside the window join the map before it is saved
+    detector.window = 0
+    detector._flush_window()
+    fabmap.save(out / "map.npz")
+    n_acc = sum(r.accepted for r in results)
+    print(f"{len(results)} frames, {n_acc} loop closures accepted (p >= {cfg['loop_closure']['threshold']})")
+    print(f"wrote {out / 'detections.csv'} and {out / 'map.npz'}")
+    return 0
+
+
+def cmd_query(args) -> int:
+    from .fabmap import FabMap
+
+    models = _models(args)
+    fabmap = FabMap.load(args.map)
+    obs = models.encoder.encode(args.image)
+    match = fabmap.localize(obs.bits)
+    order = np.argsort(-match.posterior[1:])[: args.top]
+    result = {
+        "image": str(args.image), "n_words_observed": int(obs.words.size),
+        "new_place_probability": float(match.new_place_probability),
+        "best": [{"place": int(i), "frames": fabmap.place_frames_[i], "probability": float(match.posterior[1 + i])}
+                 for i in order],
+    }
+    print(json.dumps(result, indent=2))
+    return 0
+
+
+def cmd_evaluate(args) -> int:
+    from .datasets import load_dataset
+    from .evaluation.report import markdown_table
+    from .evaluation.run import TABLE_COLUMNS, evaluate_dataset
+
+    cfg = _config(args)
+    dataset = load_dataset(args.dataset)
+    models = _models(args)
+    metrics = evaluate_dataset(dataset, models, cfg, args.out, progress=not args.quiet, plots=not args.no_plots)
+    print((Path(args.out) / "metrics.md").read_text())
+    print(f"outputs in {args.out}: metrics.json, metrics.md, metrics.csv, detections.csv"
+          + ("" if args.no_plots else ", pr_curve.png, posterior_matrix.png"))
+    return 0
+
+
+def cmd_demo(args) -> int:
+    from importlib import resources
+
+    from .datasets import load_dataset
+    from .evaluation.run import evaluate_dataset
+    from .training import load_models
+
+    from .config import resolve_config
+
+    demo_dir = Path(str(resources.files("fabplace") / "data" / "demo"))
+    dataset = load_dataset(demo_dir)
+    cfg = resolve_config(list(args.set or []))
+    cfg["loop_closure"]["window"] = int(dataset.meta.get("demo_window", 10))
+    t0 = time.perf_counter()
+    models = load_models()
+    evaluate_dataset(dataset, models, cfg, args.out, progress=not args.quiet)
+    print(f"fabplace demo: {dataset.n_map} frames of {dataset.meta.get('description', dataset.name)}")
+    print(f"models: {models.source}; window {cfg['loop_closure']['window']} frames\n")
+    print((Path(args.out) / "metrics.md").read_text())
+    print(f"finished in {time.perf_counter() - t0:.1f} s; plots: {Path(args.out) / 'pr_curve.png'}, "
+          f"{Path(args.out) / 'posterior_matrix.png'}; detections: {Path(args.out) / 'detections.csv'}")
+    return 0
+
+
+# ---------------------------------------------------------------------------- parser
+def _add_common(p):
+    p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress bars, warnings only")
+
+
+def _add_models(p, *, train=True):
+    p.add_argument("--models", metavar="DIR", help="folder with NAME.encoder.npz, NAME.tree.npz, NAME.train.npz "
+                   "(default: the shipped vocab/)")
+    p.add_argument("--models-name", default="default", metavar="NAME", help="file stem in --models (default: default)")
+    if train:
+        p.add_argument("--train", nargs="+", metavar="DIR", help="train vocabulary and tree on these image "
+                       "folders / datasets first instead of using --models")
+        p.add_argument("--train-frames", metavar="A:B", help="use only training images A..B-1 (sorted order)")
+        p.add_argument("--extractor", choices=["sift", "orb"], default="sift", help="features for --train")
+        p.add_argument("--n-words", type=int, default=1500, help="vocabulary size for --train")
+        p.add_argument("--seed", type=int, default=0, help="random seed for --train")
+
+
+def _add_config(p):
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="override a configuration value, e.g. --set loop_closure.threshold=0.99 "
+                        "(repeatable; see fabplace/config.py)")
+    p.add_argument("--window", type=int, help="frames excluded from the hypotheses (default 40)")
+    p.add_argument("--new-place", choices=["mean_field", "sampled"], help="new-place model")
+    p.add_argument("--no-geometric", action="store_true", help="turn off geometric verification")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="fabplace",
+        description="Probabilistic visual place recognition and loop closure (FAB-MAP). "
+                    "Images -> local features -> bag of words -> Chow-Liu tree -> FAB-MAP posterior.",
+        epilog="Start with `fabplace demo`; evaluate a dataset with `fabplace evaluate DIR --out OUT`.",
+    )
+    parser.add_argument("--version", action="version", version=f"fabplace {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+
+    p = sub.add_parser("demo", help="end-to-end loop closure on the embedded lip6-outdoor sample (< 2 min)",
+                       description="Run loop-closure evaluation on the small real sample shipped inside "
+                                   "fabplace, with the shipped vocabulary, and print the table.")
+    p.add_argument("--out", default="fabplace-demo", help="output folder (default: ./fabplace-demo)")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE", help="configuration override")
+    _add_common(p)
+    p.set_defaults(func=cmd_demo)
+
+    p = sub.add_parser("evaluate", help="accuracy / precision-recall on a dataset in layout v1",
+                       description="Evaluate on a dataset folder (layout v1: dataset.json + images + "
+                                   "ground truth). Sequences: online loop closure with a window; traverses: "
+                                   "queries localised against the reference run.")
+    p.add_argument("dataset", help="dataset folder")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--tolerance", type=int, help="match tolerance in frames (default: the dataset's)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    _add_models(p)
+    _add_config(p)
+    _add_common(p)
+    p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("run", help="online loop closure over an image folder; detections CSV + map",
+                       description="Process images in sorted-name order as one online sequence.")
+    p.add_argument("images", help="image folder (or dataset folder)")
+    p.add_argument("--out", required=True, help="output folder (detections.csv, map.npz)")
+    _add_models(p)
+    _add_config(p)
+    _add_common(p)
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser("query", help="one image against a saved map",
+                       description="Localise one image against a map written by `fabplace run`.")
+    p.add_argument("image")
+    p.add_argument("--map", required=True, help="map.npz from `fabplace run`")
+    p.add_argument("--top", type=int, default=5, help="places to list")
+    _add_models(p, train=False)
+    _add_common(p)
+    p.set_defaults(func=cmd_query)
+
+    p = sub.add_parser("features", help="extract local features from images",
+                       description="Extract SIFT or ORB features; optionally save them.")
+    p.add_argument("images", nargs="+", help="image files or folders")
+    p.add_argument("--extractor", choices=["sift", "orb"], default="sift")
+    p.add_argument("--out", help="write features to this .npz")
+    _add_common(p)
+    p.set_defaults(func=cmd_features)
+
+    p = sub.add_parser("vocab", help="train a visual vocabulary (encoder file)",
+                       description="k-means (SIFT) or k-majority in Hamming space (ORB) over descriptors.")
+    p.add_argument("images", nargs="+", help="image files, folders or datasets")
+    p.add_argument("--out", required=True, help="NAME.encoder.npz")
+    p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
+    p.add_argument("--extractor", choices=["sift", "orb"], default="sift")
+    p.add_argument("--n-words", type=int, default=1500)
+    p.add_argument("--seed", type=int, default=0)
+    _add_common(p)
+    p.set_defaults(func=cmd_vocab)
+
+    p = sub.add_parser("tree", help="train a Chow-Liu tree with an encoder",
+                       description="Encode training images and learn the Chow-Liu tree over their bits.")
+    p.add_argument("images", nargs="+", help="image files, folders or datasets")
+    p.add_argument("--encoder", required=True, help="NAME.encoder.npz from `fabplace vocab`")
+    p.add_argument("--out", required=True, help="NAME.tree.npz")
+    p.add_argument("--observations-out", help="also write the training observations (NAME.train.npz)")
+    p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
+    _add_common(p)
+    p.set_defaults(func=cmd_tree)
+
+    p = sub.add_parser("train", help="vocabulary + tree + training observations in one go",
+                       description="Train the three model files `--models` expects.")
+    p.add_argument("images", nargs="+", help="image files, folders or datasets")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--name", default="default", help="file stem (default: default)")
+    p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
+    p.add_argument("--extractor", choices=["sift", "orb"], default="sift")
+    p.add_argument("--n-words", type=int, default=1500)
+    p.add_argument("--seed", type=int, default=0)
+    _add_common(p)
+    p.set_defaults(func=cmd_train)
+    return parser
+
+
+def main(argv=None) -> int:
+    """Entry point of the ``fabplace`` command; returns the exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "command", None):
+        parser.print_help()
+        return 0
+    level = logging.WARNING if args.quiet else (logging.INFO if args.verbose == 1 else
+                                                 logging.DEBUG if args.verbose > 1 else logging.WARNING)
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
+    import matplotlib
+
+    matplotlib.use("Agg")
+    from .exceptions import FabplaceError
+
+    try:
+        return int(args.func(args) or 0)
+    except FabplaceError as exc:
+        print(f"fabplace {args.command}: error: {exc}", file=sys.stderr)
+        return 2

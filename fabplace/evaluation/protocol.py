@@ -1,0 +1,238 @@
+"""The evaluation protocols: online loop closure over a sequence, localisation of a query
+traverse against a reference traverse. Both write the same family of outputs."""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from ..fabmap import FabMap
+from ..loop_closure import LoopClosureDetector, LoopClosureResult
+from ..geometry import verify_pair
+from ..posterior import log_posterior, smooth
+from ..progress import progress_bar
+from .metrics import (
+    confidence,
+    detection_correct,
+    dilate_ground_truth,
+    median_confidence,
+    precision_recall,
+    top1_accuracy,
+)
+
+logger = logging.getLogger(__name__)
+
+
+def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = None) -> FabMap:
+    """Make an empty :class:`FabMap` from the ``fabmap`` section of a configuration.
+
+    Parameters
+    ----------
+    tree : ChowLiuTree
+    config : dict
+        Full configuration (see :data:`fabplace.config.DEFAULT_CONFIG`).
+    training_observations : ndarray of shape (n_train, n_bits), optional
+        Needed by the sampled new-place model; must not contain the map's frames.
+    """
+    f = config["fabmap"]
+    fm = FabMap(
+        tree,
+        p_obs_given_exists=f["p_obs_given_exists"],
+        p_obs_given_absent=f["p_obs_given_absent"],
+        model=f["model"],
+        new_place=f["new_place"],
+        n_samples=f["n_samples"],
+        smoothing=f["smoothing"],
+        random_state=config.get("random_state", 0),
+    )
+    if f["new_place"] == "sampled":
+        if training_observations is None:
+            raise ValueError("new_place='sampled' needs training observations disjoint from the map")
+        fm.add_training(training_observations)
+    return fm
+
+
+def build_detector(fabmap: FabMap, config: dict) -> LoopClosureDetector:
+    """A :class:`LoopClosureDetector` from the ``loop_closure`` section of a configuration."""
+    lc = config["loop_closure"]
+    return LoopClosureDetector(
+        fabmap,
+        window=lc["window"],
+        threshold=lc["threshold"],
+        geometric_verification=lc["geometric_verification"],
+        min_inliers=lc["min_inliers"],
+        ratio=lc["ratio"],
+        consistency=lc["consistency"],
+        consistency_tolerance=lc["consistency_tolerance"],
+        motion_model=lc["motion_model"],
+        p_new_place=lc["p_new_place"],
+        motion_bias=lc["motion_bias"],
+        random_state=config.get("random_state", 0),
+    )
+
+
+def run_sequence(
+    detector: LoopClosureDetector,
+    observations: np.ndarray,
+    features: Sequence | None = None,
+    *,
+    progress: bool = False,
+) -> list[LoopClosureResult]:
+    """Feed a sequence of observations (capture order) through ``detector``.
+
+    Parameters
+    ----------
+    observations : ndarray of uint8, shape (n_frames, n_bits)
+    features : sequence of Features, optional
+        Needed for geometric verification.
+
+    Returns
+    -------
+    list of LoopClosureResult, one per frame
+    """
+    out = []
+    for i in progress_bar(range(len(observations)), enabled=progress, desc="loop closure"):
+        out.append(detector.process(observations[i], features=None if features is None else features[i], frame_id=i))
+    return out
+
+
+def sequence_metrics(
+    results: Sequence[LoopClosureResult], ground_truth: np.ndarray, *, tolerance: int, threshold: float
+) -> dict[str, Any]:
+    """Precision-recall figures of an online run.
+
+    Parameters
+    ----------
+    results : sequence of LoopClosureResult, one per frame
+    ground_truth : bool ndarray of shape (n_frames, n_frames)
+        ``ground_truth[i, j]``: frame j is a true match of query frame i.
+    tolerance : int
+        A detection (i, j) is true if a listed match of i lies within ``tolerance`` frames of j.
+    threshold : float
+        Acceptance threshold (reported precision and recall at it).
+
+    Returns
+    -------
+    dict
+        ``recall_at_100_precision``, ``average_precision``, ``precision_at_threshold``,
+        ``recall_at_threshold``, ``n_positives``, ``n_queries``, ``n_accepted`` and the curve.
+    """
+    gt = np.asarray(ground_truth, dtype=bool)
+    best = np.array([r.best_frame for r in results], dtype=np.int64)
+    scores = np.array([r.score for r in results], dtype=np.float64)
+    accepted = np.array([r.accepted for r in results], dtype=bool)
+    gt_tol = dilate_ground_truth(gt, tolerance) if tolerance > 0 else gt
+    correct = detection_correct(best, gt_tol)
+    n_pos = int(gt.any(axis=1).sum())
+    valid = np.isfinite(scores) | (scores == np.inf)
+    curve = precision_recall(np.where(valid, scores, -np.inf), correct, n_pos)
+    tp = int((accepted & correct).sum())
+    n_acc = int(accepted.sum())
+    return {
+        "recall_at_100_precision": float(curve.recall_at_100_precision),
+        "average_precision": float(curve.average_precision),
+        "precision_at_threshold": float(tp / n_acc) if n_acc else float("nan"),
+        "recall_at_threshold": float(tp / n_pos) if n_pos else float("nan"),
+        "threshold": float(threshold),
+        "n_accepted": n_acc,
+        "n_true_accepted": tp,
+        "n_positives": n_pos,
+        "n_queries": int(len(results)),
+        "match_tolerance_frames": int(tolerance),
+        "_curve": curve,
+        "_correct": correct,
+    }
+
+
+def localize_traverse(
+    fabmap: FabMap,
+    map_observations: np.ndarray,
+    query_observations: np.ndarray,
+    *,
+    progress: bool = False,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Build a map from the reference run and compare every query with it (no insertion).
+
+    Returns
+    -------
+    log_likelihood : ndarray of shape (n_query, 1 + n_map)
+        Column 0 = new place, column j + 1 = reference image j.
+    ms_per_query : ndarray of shape (n_query,)
+    """
+    if fabmap.n_places:
+        raise ValueError("localize_traverse needs an empty map")
+    fabmap.add(map_observations, frame_ids=list(range(len(map_observations))))
+    rows = []
+    times = []
+    for i in progress_bar(range(len(query_observations)), enabled=progress, desc="localising"):
+        t0 = time.perf_counter()
+        rows.append(fabmap.compare(query_observations[i][None, :])[0])
+        times.append((time.perf_counter() - t0) * 1e3)
+    return np.vstack(rows) if rows else np.zeros((0, 1 + fabmap.n_places)), np.asarray(times)
+
+
+def traverse_metrics(
+    log_likelihood: np.ndarray,
+    ground_truth: np.ndarray,
+    *,
+    smoothing: float,
+    threshold: float,
+    verified: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """Accuracy, confidence and precision-recall for a query traverse.
+
+    Parameters
+    ----------
+    log_likelihood : ndarray of shape (n_query, 1 + n_map)
+        Column 0 = new place.
+    ground_truth : bool ndarray of shape (n_query, n_map)
+    smoothing : float
+        Posterior smoothing factor (for the probability threshold only).
+    threshold : float
+        Acceptance threshold on the smoothed posterior.
+    verified : bool ndarray of shape (n_query,), optional
+        Geometric verification of each query's best place; failures get score -inf.
+    """
+    gt = np.asarray(ground_truth, dtype=bool)
+    lp = log_posterior(log_likelihood)
+    best = np.argmax(lp[:, 1:], axis=1)
+    n = lp.shape[0]
+    lp_best = lp[np.arange(n), 1 + best]
+    rest = lp.copy()
+    rest[np.arange(n), 1 + best] = -np.inf
+    from scipy.special import logsumexp
+
+    log_odds = lp_best - logsumexp(rest, axis=1)
+    scores = log_odds.copy()
+    if verified is not None:
+        scores = np.where(verified, scores, -np.inf)
+    correct = detection_correct(best, gt)
+    n_pos = int(gt.any(axis=1).sum())
+    curve = precision_recall(scores, correct, n_pos)
+    probs = smooth(np.exp(lp), smoothing)
+    accepted = probs[np.arange(n), 1 + best] >= threshold
+    if verified is not None:
+        accepted &= verified
+    tp = int((accepted & correct).sum())
+    conf = confidence(log_likelihood, gt, new_place_column=True)
+    mc = median_confidence(conf)
+    return {
+        "accuracy": float(top1_accuracy(best, gt)),
+        "median_confidence": float(mc["median"]),
+        "median_log10_confidence": float(mc["median_log10"]),
+        "recall_at_100_precision": float(curve.recall_at_100_precision),
+        "average_precision": float(curve.average_precision),
+        "precision_at_threshold": float(tp / accepted.sum()) if accepted.sum() else float("nan"),
+        "recall_at_threshold": float(tp / n_pos) if n_pos else float("nan"),
+        "threshold": float(threshold),
+        "n_accepted": int(accepted.sum()),
+        "n_positives": n_pos,
+        "n_queries": int(n),
+        "_curve": curve,
+        "_correct": correct,
+        "_best": best,
+        "_posterior": np.exp(lp[:, 1:]),
+    }

@@ -1,0 +1,191 @@
+"""``evaluate_dataset``: a dataset in layout v1 in, metrics, tables and plots out."""
+from __future__ import annotations
+
+import logging
+import platform
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ..datasets import Dataset
+from ..geometry import verify_pair
+from .protocol import (
+    build_detector,
+    build_fabmap,
+    localize_traverse,
+    run_sequence,
+    sequence_metrics,
+    traverse_metrics,
+)
+
+logger = logging.getLogger(__name__)
+
+#: Columns of the human-readable table, in order.
+TABLE_COLUMNS = [
+    "dataset", "tolerance", "recall_at_100_precision", "average_precision",
+    "precision_at_threshold", "recall_at_threshold", "accuracy", "median_confidence",
+    "n_queries", "n_positives", "median_ms_per_query",
+]
+
+
+def _encode(models, images, progress, desc):
+    t0 = time.perf_counter()
+    obs, feats = models.encoder.encode_many(images, progress=progress, desc=desc)
+    ms = (time.perf_counter() - t0) * 1e3 / max(len(images), 1)
+    return obs, feats, ms
+
+
+def evaluate_dataset(
+    dataset: Dataset,
+    models,
+    config: dict,
+    out_dir,
+    *,
+    progress: bool = False,
+    plots: bool = True,
+    observations: tuple | None = None,
+) -> dict[str, Any]:
+    """Run the protocol matching the dataset's kind and write the outputs.
+
+    Sequence datasets: every frame is localised online against the frames older than the
+    window (then queued for insertion); detections are scored with the dataset's match
+    tolerance (or the configured one) and strictly (tolerance 0).
+    Traverse datasets: the reference run is the map, each query is localised without
+    being added; top-1 accuracy, confidence and precision-recall.
+
+    Parameters
+    ----------
+    dataset : Dataset
+    models : Models
+        Encoder, tree and training observations.
+    config : dict
+        Resolved configuration.
+    out_dir : path-like
+        Receives ``metrics.json``, ``metrics.md``, ``metrics.csv``, ``detections.csv``,
+        ``pr_curve.png`` and ``posterior_matrix.png``.
+    progress : bool
+    plots : bool
+    observations : tuple, optional
+        Precomputed ``(map_obs, map_feats, query_obs, query_feats)`` (tests, sweeps).
+
+    Returns
+    -------
+    dict
+        The content of ``metrics.json``.
+    """
+    from .report import markdown_table, write_csv, write_json
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    lc = config["loop_closure"]
+    tol_cfg = config["evaluation"]["match_tolerance_frames"]
+    tolerance = int(dataset.match_tolerance_frames if tol_cfg is None else tol_cfg)
+    t_start = time.perf_counter()
+    rows: list[dict] = []
+    metrics: dict[str, Any] = {
+        "dataset": dataset.name,
+        "kind": dataset.kind,
+        "dataset_path": str(dataset.root),
+        "models": models.source,
+        "config": config,
+        "platform": {"python": platform.python_version(), "machine": platform.machine()},
+    }
+    if dataset.kind == "sequence":
+        if observations is None:
+            obs, feats, enc_ms = _encode(models, dataset.map_images, progress, "encoding frames")
+        else:
+            obs, feats = observations[0], observations[1]
+            enc_ms = float("nan")
+        fabmap = build_fabmap(models.tree, config, models.training_observations)
+        detector = build_detector(fabmap, config)
+        results = run_sequence(detector, obs, feats if lc["geometric_verification"] else None, progress=progress)
+        main = sequence_metrics(results, dataset.ground_truth, tolerance=tolerance, threshold=lc["threshold"])
+        strict = sequence_metrics(results, dataset.ground_truth, tolerance=0, threshold=lc["threshold"])
+        ms = np.array([r.inference_ms for r in results])
+        for name, m in (("tolerant", main), ("strict", strict)):
+            rows.append({"dataset": dataset.name, "tolerance": m["match_tolerance_frames"],
+                         **{k: v for k, v in m.items() if not k.startswith("_")},
+                         "accuracy": None, "median_confidence": None,
+                         "median_ms_per_query": float(np.median(ms)) if ms.size else float("nan")})
+        metrics.update({k: v for k, v in main.items() if not k.startswith("_")})
+        metrics["strict"] = {k: v for k, v in strict.items() if not k.startswith("_")}
+        metrics["median_ms_per_query"] = float(np.median(ms)) if ms.size else float("nan")
+        metrics["median_ms_encode_per_image"] = enc_ms
+        gv = [r.geometric for r in results if r.geometric is not None]
+        metrics["n_geometric_checks"] = len(gv)
+        metrics["n_geometric_passed"] = int(sum(g.accepted for g in gv))
+        detections = [
+            {"frame": r.frame, "image": dataset.map_images[r.frame].name,
+             "best_frame": r.best_frame,
+             "best_image": dataset.map_images[r.best_frame].name if r.best_frame >= 0 else "",
+             "probability": r.probability, "new_place_probability": r.new_place_probability,
+             "log_odds": r.log_odds, "score": r.score, "accepted": r.accepted,
+             "correct": bool(c), "n_places": r.n_places,
+             "n_inliers": r.geometric.n_inliers if r.geometric is not None else ""}
+            for r, c in zip(results, main["_correct"])
+        ]
+        write_csv(out / "detections.csv", detections)
+        curves = {f"tolerance {tolerance}": main["_curve"], "strict": strict["_curve"]}
+        if plots:
+            n = len(results)
+            post = np.zeros((n, n))
+            for r in results:
+                if r.log_posterior is not None and r.n_places:
+                    post[r.frame, : r.n_places] = np.exp(r.log_posterior[1:])
+            det = np.array([r.best_frame if r.accepted else -1 for r in results])
+            _plots(out, curves, post, dataset.ground_truth, det, main["_correct"], dataset.name)
+    elif dataset.kind == "traverses":
+        if observations is None:
+            mobs, mfeats, enc_ms = _encode(models, dataset.map_images, progress, "encoding reference")
+            qobs, qfeats, _ = _encode(models, dataset.query_images, progress, "encoding queries")
+        else:
+            mobs, mfeats, qobs, qfeats = observations
+            enc_ms = float("nan")
+        fabmap = build_fabmap(models.tree, config, models.training_observations)
+        loglik, ms = localize_traverse(fabmap, mobs, qobs, progress=progress)
+        verified = None
+        best0 = np.argmax(loglik[:, 1:], axis=1)
+        if lc["geometric_verification"]:
+            verified = np.array([
+                verify_pair(qfeats[i], mfeats[best0[i]], ratio=lc["ratio"], min_inliers=lc["min_inliers"],
+                            random_state=config.get("random_state", 0)).accepted
+                for i in range(len(qobs))
+            ], dtype=bool)
+        m = traverse_metrics(loglik, dataset.ground_truth, smoothing=config["fabmap"]["smoothing"],
+                             threshold=lc["threshold"], verified=verified)
+        metrics.update({k: v for k, v in m.items() if not k.startswith("_")})
+        metrics["median_ms_per_query"] = float(np.median(ms)) if ms.size else float("nan")
+        metrics["median_ms_encode_per_image"] = enc_ms
+        rows.append({"dataset": dataset.name, "tolerance": 0,
+                     **{k: v for k, v in m.items() if not k.startswith("_")},
+                     "median_ms_per_query": metrics["median_ms_per_query"]})
+        detections = [
+            {"query": i, "image": dataset.query_images[i].name, "best_reference": int(m["_best"][i]),
+             "best_image": dataset.map_images[int(m["_best"][i])].name,
+             "posterior": float(m["_posterior"][i, m["_best"][i]]), "correct": bool(m["_correct"][i]),
+             "verified": "" if verified is None else bool(verified[i])}
+            for i in range(len(qobs))
+        ]
+        write_csv(out / "detections.csv", detections)
+        if plots:
+            _plots(out, {"queries": m["_curve"]}, m["_posterior"], dataset.ground_truth, m["_best"], m["_correct"], dataset.name)
+    else:  # the loader refuses other kinds already
+        raise ValueError(f"unknown dataset kind {dataset.kind!r}")
+    metrics["seconds_total"] = time.perf_counter() - t_start
+    write_json(out / "metrics.json", metrics)
+    write_csv(out / "metrics.csv", rows)
+    (out / "metrics.md").write_text(markdown_table(rows, columns=TABLE_COLUMNS) + "\n")
+    return metrics
+
+
+def _plots(out: Path, curves, posterior, gt, detections, correct, title):
+    from .plots import plot_posterior_matrix, plot_pr_curves, save_figure
+
+    save_figure(plot_pr_curves(curves, title=f"{title}: precision-recall"), out / "pr_curve.png")
+    save_figure(
+        plot_posterior_matrix(posterior, gt, detections=detections, correct=correct,
+                              title=f"{title}: posterior (rows = queries)"),
+        out / "posterior_matrix.png",
+    )

@@ -1,0 +1,284 @@
+"""Online loop-closure detection on top of FAB-MAP.
+
+Frames arrive one at a time. Each frame is localised against the places built from frames
+older than ``window``; then it joins a queue and becomes a place itself once it is older
+than the window. The posterior is therefore normalised over *eligible* places plus the new
+place: the recent frames, which look like the query because they were taken a moment ago,
+never soak up the probability mass (openFABMAP adds every frame at once and suffers from it).
+
+Optional gates on the best candidate:
+
+* geometric verification (ratio-test matching + RANSAC fundamental matrix);
+* temporal consistency: the last ``consistency`` frames must all point at nearby places
+  (as DLoopDetector); the ranking score of a consistent detection is the smallest score
+  in the run, so a threshold on it means "all k frames above the threshold".
+
+A simple motion prior (openFABMAP's "motion model") is available: the previous posterior
+flows to the neighbouring places, the new place keeps prior ``p_new_place``.
+"""
+from __future__ import annotations
+
+import logging
+import time
+from collections import deque
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.special import logsumexp
+
+from .fabmap import FabMap
+from .geometry import GeometricCheck, verify_pair
+from .posterior import log_posterior, smooth
+
+logger = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LoopClosureResult:
+    """Answer for one frame.
+
+    Attributes
+    ----------
+    frame : int
+        Frame id of the query.
+    best_place : int
+        Index of the most probable eligible place, -1 when the map is still empty.
+    best_frame : int
+        First frame of that place (-1 if none).
+    probability : float
+        Smoothed posterior of ``best_place`` (FAB-MAP practice; capped near 0.99).
+    new_place_probability : float
+        Smoothed posterior of the new-place hypothesis.
+    log_odds : float
+        Unsmoothed log(p / (1 - p)) of the best place: the ranking score.
+    score : float
+        ``log_odds`` after the gates (``-inf`` when a gate rejected the candidate).
+    accepted : bool
+        Loop closure declared: probability >= threshold and every enabled gate passed.
+    n_places : int
+        Number of eligible places the frame was compared with.
+    geometric : GeometricCheck or None
+        Result of geometric verification when enabled and run.
+    consistent : bool or None
+        Result of the temporal-consistency gate when enabled.
+    inference_ms : float
+        Time spent on likelihood + posterior (no feature extraction).
+    log_posterior : ndarray of shape (1 + n_places,)
+        Unsmoothed log posterior, column 0 = new place, column j + 1 = place j.
+    """
+
+    frame: int
+    best_place: int
+    best_frame: int
+    probability: float
+    new_place_probability: float
+    log_odds: float
+    score: float
+    accepted: bool
+    n_places: int
+    geometric: GeometricCheck | None = None
+    consistent: bool | None = None
+    inference_ms: float = 0.0
+    log_posterior: np.ndarray | None = field(default=None, repr=False)
+
+
+class LoopClosureDetector:
+    """Feed frames in capture order; get a loop-closure decision for each.
+
+    Parameters
+    ----------
+    fabmap : FabMap
+        The inference engine; its map is filled by the detector (places = frames older
+        than the window). Pass an empty map (training data may already be added).
+    window : int, default 40
+        The most recent ``window`` frames are not hypotheses yet.
+    threshold : float, default 0.98
+        Smoothed posterior needed to accept a loop closure.
+    geometric_verification : bool, default False
+        Verify the best candidate with RANSAC on local features (needs features).
+    min_inliers : int, default 20
+        RANSAC inliers needed to pass geometric verification.
+    ratio : float, default 0.8
+        Lowe ratio for descriptor matching.
+    consistency : int, default 1
+        Number of consecutive frames whose best places must agree (1 = off).
+    consistency_tolerance : int, default 3
+        Two consecutive detections agree when their place indices differ by at most this.
+    motion_model : bool, default False
+        Use the motion prior instead of the uniform prior.
+    p_new_place : float, default 0.9
+        Prior of the new place under the motion model (openFABMAP ``Pnew``).
+    motion_bias : float, default 0.5
+        Share of the moved mass that goes forward (place k -> k+1) vs backward.
+    random_state : int, default 0
+        Seed of RANSAC.
+    """
+
+    def __init__(
+        self,
+        fabmap: FabMap,
+        *,
+        window: int = 40,
+        threshold: float = 0.98,
+        geometric_verification: bool = False,
+        min_inliers: int = 20,
+        ratio: float = 0.8,
+        consistency: int = 1,
+        consistency_tolerance: int = 3,
+        motion_model: bool = False,
+        p_new_place: float = 0.9,
+        motion_bias: float = 0.5,
+        random_state: int = 0,
+    ):
+        if int(window) < 0:
+            raise ValueError(f"window must be >= 0, got {window}")
+        if not 0.0 < float(threshold) <= 1.0:
+            raise ValueError(f"threshold must be in (0, 1], got {threshold}")
+        if int(consistency) < 1:
+            raise ValueError(f"consistency must be >= 1, got {consistency}")
+        if not 0.0 < float(p_new_place) < 1.0:
+            raise ValueError(f"p_new_place must be in (0, 1), got {p_new_place}")
+        if not 0.0 <= float(motion_bias) <= 1.0:
+            raise ValueError(f"motion_bias must be in [0, 1], got {motion_bias}")
+        self.fabmap = fabmap
+        self.window = int(window)
+        self.threshold = float(threshold)
+        self.geometric_verification = bool(geometric_verification)
+        self.min_inliers = int(min_inliers)
+        self.ratio = float(ratio)
+        self.consistency = int(consistency)
+        self.consistency_tolerance = int(consistency_tolerance)
+        self.motion_model = bool(motion_model)
+        self.p_new_place = float(p_new_place)
+        self.motion_bias = float(motion_bias)
+        self.random_state = random_state
+        self._pending: deque = deque()  # (frame_id, observation, features) not yet in the map
+        self._place_features: list = []  # features of each place's first frame (GV)
+        self._place_first_frame: list[int] = []
+        self._recent: deque = deque(maxlen=max(self.consistency - 1, 1))
+        self._prev_log_post: np.ndarray | None = None
+        self._n_frames = 0
+
+    # ----------------------------------------------------------------------------------
+    @property
+    def n_frames(self) -> int:
+        """Frames processed so far."""
+        return self._n_frames
+
+    def _flush_window(self) -> None:
+        # Frames older than the window become places.
+        while len(self._pending) > self.window:
+            frame_id, obs, feats = self._pending.popleft()
+            self.fabmap.add(obs[None, :], frame_ids=[frame_id])
+            self._place_features.append(feats)
+            self._place_first_frame.append(frame_id)
+
+    def _motion_log_prior(self, n_places: int) -> np.ndarray:
+        """Prior over [new, places]: the previous posterior moved one step (Markov transition).
+
+        Mass on place k stays (1/3), moves forward to k+1 (2/3 * bias) or back to k-1
+        (2/3 * (1 - bias)), as openFABMAP's motion model; mass that would leave the map
+        stays at k. Mass that was on the new place spreads uniformly over the places.
+        """
+        places = np.full(n_places, 1.0 / n_places)
+        prev = self._prev_log_post
+        if prev is not None and prev.size > 1:
+            p = np.exp(prev)
+            p_places = p[1 : 1 + n_places]
+            k = p_places.size
+            idx = np.arange(k)
+            moved = np.zeros(n_places)
+            moved[:k] += p_places / 3.0
+            fwd = (2.0 / 3.0) * self.motion_bias * p_places
+            bwd = (2.0 / 3.0) * (1.0 - self.motion_bias) * p_places
+            ok = idx + 1 < n_places
+            moved[idx[ok] + 1] += fwd[ok]
+            moved[idx[~ok]] += fwd[~ok]
+            ok = idx - 1 >= 0
+            moved[idx[ok] - 1] += bwd[ok]
+            moved[idx[~ok]] += bwd[~ok]
+            places = p[0] * places + moved
+            places /= places.sum()
+        prior = np.empty(n_places + 1)
+        prior[0] = self.p_new_place
+        prior[1:] = (1.0 - self.p_new_place) * places
+        with np.errstate(divide="ignore"):
+            return np.log(prior)
+
+    def process(self, observation, *, features=None, frame_id: int | None = None) -> LoopClosureResult:
+        """Process the next frame.
+
+        Parameters
+        ----------
+        observation : ndarray of uint8, shape (n_bits,)
+            Binary observation of the frame.
+        features : Features, optional
+            Its local features; required when ``geometric_verification`` is on.
+        frame_id : int, optional
+            Defaults to the running frame counter.
+
+        Returns
+        -------
+        LoopClosureResult
+        """
+        if frame_id is None:
+            frame_id = self._n_frames
+        if self.geometric_verification and features is None:
+            raise ValueError("geometric_verification=True needs the frame's features")
+        obs = np.asarray(observation)
+        if obs.ndim != 1:
+            raise ValueError(f"observation must be one vector of shape (n_bits,), got {obs.shape}")
+        self._flush_window()
+        n_places = self.fabmap.n_places
+        t0 = time.perf_counter()
+        loglik = self.fabmap.compare(obs[None, :])[0]
+        if self.motion_model and n_places > 0:
+            log_prior = self._motion_log_prior(n_places)
+        else:
+            log_prior = None
+        log_post = log_posterior(loglik[None, :], None if log_prior is None else log_prior[None, :])[0]
+        probs = smooth(np.exp(log_post)[None, :], self.fabmap.smoothing)[0]
+        self._prev_log_post = log_post
+        if n_places > 0:
+            best = int(np.argmax(log_post[1:]))
+            lp_best = log_post[1 + best]
+            others = np.delete(log_post, 1 + best)
+            log_odds = float(lp_best - logsumexp(others)) if others.size else np.inf
+            best_frame = self._place_first_frame[best]
+            prob = float(probs[1 + best])
+        else:
+            best, best_frame, prob, log_odds = -1, -1, 0.0, -np.inf
+        inference_ms = (time.perf_counter() - t0) * 1e3
+
+        score = log_odds
+        geometric = None
+        if best >= 0 and self.geometric_verification:
+            geometric = verify_pair(
+                features, self._place_features[best], ratio=self.ratio,
+                min_inliers=self.min_inliers, random_state=self.random_state,
+            )
+            if not geometric.accepted:
+                score = -np.inf
+        detection = bool(best >= 0 and prob >= self.threshold and score > -np.inf)
+        consistent = None
+        accepted = detection
+        if self.consistency > 1:
+            history = list(self._recent)  # (best, gated score, detection) of earlier frames
+            run = history + [(best, score, detection)]
+            consistent = bool(
+                len(history) == self.consistency - 1
+                and all(b >= 0 for b, _, _ in run)
+                and all(abs(a[0] - b[0]) <= self.consistency_tolerance for a, b in zip(run, run[1:]))
+            )
+            self._recent.append((best, score, detection))
+            # ranking score: the weakest link of the run, so "score >= t" means all k frames pass
+            score = min(s for _, s, _ in run) if consistent else -np.inf
+            accepted = consistent and all(d for _, _, d in run)
+        self._pending.append((frame_id, obs.astype(np.uint8, copy=True), features))
+        self._n_frames += 1
+        return LoopClosureResult(
+            frame=int(frame_id), best_place=best, best_frame=int(best_frame), probability=prob,
+            new_place_probability=float(probs[0]), log_odds=float(log_odds), score=float(score),
+            accepted=accepted, n_places=n_places, geometric=geometric, consistent=consistent,
+            inference_ms=inference_ms, log_posterior=log_post,
+        )

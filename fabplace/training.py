@@ -1,0 +1,139 @@
+"""Training the models an observation needs: vocabulary, encoder, Chow-Liu tree."""
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+from importlib import resources
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .chow_liu import ChowLiuTree
+from .encoder import ObservationEncoder
+from .features import make_extractor
+from .images import read_image
+from .io import load_observations
+from .progress import progress_bar
+from .vocabulary import Vocabulary
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_MODEL_NAME = "default"
+
+
+@dataclass
+class Models:
+    """Everything needed to turn images into FAB-MAP inputs.
+
+    Attributes
+    ----------
+    encoder : ObservationEncoder
+    tree : ChowLiuTree
+    training_observations : ndarray of uint8, shape (n_train, n_bits)
+        The observations the tree was learnt from (samples for the sampled new place).
+    source : str
+        Where the models came from (for reports).
+    """
+
+    encoder: ObservationEncoder
+    tree: ChowLiuTree
+    training_observations: np.ndarray
+    source: str
+
+
+def train_models(
+    images: Sequence,
+    *,
+    extractor: str = "sift",
+    extractor_params: dict | None = None,
+    n_words: int = 1500,
+    max_descriptors: int = 200_000,
+    smoothing_eps: float = 0.01,
+    random_state=0,
+    progress: bool = False,
+) -> Models:
+    """Train vocabulary and Chow-Liu tree on a list of images.
+
+    Parameters
+    ----------
+    images : sequence of paths or arrays
+        Training images; keep them disjoint from the map you will evaluate on.
+    extractor : {"sift", "orb"}
+    extractor_params : dict, optional
+    n_words : int
+        Vocabulary size.
+    max_descriptors : int
+        Descriptors subsampled (seeded) for clustering.
+    smoothing_eps : float
+        Chow-Liu probability smoothing.
+    random_state : int
+    progress : bool
+
+    Returns
+    -------
+    Models
+    """
+    if len(images) < 2:
+        raise ValueError(f"need at least 2 training images, got {len(images)}")
+    ext = make_extractor(extractor, **(extractor_params or {}))
+    feats = []
+    for img in progress_bar(images, enabled=progress, desc="features"):
+        feats.append(ext.extract(read_image(img) if not isinstance(img, np.ndarray) else img))
+    descriptors = [f.descriptors for f in feats if f.n]
+    n_desc = sum(len(d) for d in descriptors)
+    logger.info("training vocabulary: %d words from %d descriptors of %d images", n_words, n_desc, len(images))
+    vocab = Vocabulary(n_words, max_descriptors=max_descriptors, random_state=random_state).fit(descriptors)
+    encoder = ObservationEncoder(ext, vocab)
+    X = np.zeros((len(feats), encoder.n_bits), dtype=np.uint8)
+    for i, f in enumerate(feats):
+        X[i] = encoder.encode_features(f).bits
+    logger.info("training Chow-Liu tree over %d bits from %d images", X.shape[1], X.shape[0])
+    tree = ChowLiuTree(smoothing_eps=smoothing_eps).fit(X)
+    return Models(encoder=encoder, tree=tree, training_observations=X, source=f"trained on {len(images)} images")
+
+
+def shipped_model_dir() -> Path:
+    """Folder of the shipped vocabularies (the repository's ``vocab/``)."""
+    try:
+        root = resources.files("fabplace.vocab")
+        path = Path(str(root))
+        if (path / f"{DEFAULT_MODEL_NAME}.encoder.npz").exists():
+            return path
+    except (ModuleNotFoundError, TypeError):
+        pass
+    return Path(__file__).resolve().parents[1] / "vocab"
+
+
+def load_models(directory=None, name: str = DEFAULT_MODEL_NAME) -> Models:
+    """Load ``NAME.encoder.npz``, ``NAME.tree.npz`` and ``NAME.train.npz`` from a folder.
+
+    Parameters
+    ----------
+    directory : path-like, optional
+        Defaults to the shipped ``vocab/``.
+    name : str
+        File stem.
+    """
+    directory = Path(directory) if directory is not None else shipped_model_dir()
+    encoder = ObservationEncoder.load(directory / f"{name}.encoder.npz")
+    tree = ChowLiuTree.load(directory / f"{name}.tree.npz")
+    X, _ = load_observations(directory / f"{name}.train.npz")
+    if tree.n_words_ != encoder.n_bits or X.shape[1] != encoder.n_bits:
+        raise ValueError(
+            f"models in {directory} disagree: encoder has {encoder.n_bits} bits, tree "
+            f"{tree.n_words_}, training observations {X.shape[1]}"
+        )
+    return Models(encoder=encoder, tree=tree, training_observations=X, source=str(directory / name))
+
+
+def save_models(models: Models, directory, name: str = DEFAULT_MODEL_NAME, *, params: dict | None = None) -> list[Path]:
+    """Write the three files :func:`load_models` reads."""
+    from .io import save_observations
+
+    directory = Path(directory)
+    return [
+        models.encoder.save(directory / f"{name}.encoder.npz"),
+        models.tree.save(directory / f"{name}.tree.npz"),
+        save_observations(directory / f"{name}.train.npz", models.training_observations, params=params),
+    ]
