@@ -1,0 +1,214 @@
+"""Writing evaluation results: JSON, CSV and Markdown tables.
+
+Files are written through a temporary file in the destination folder and ``os.replace``,
+so an interrupted run never leaves a truncated result in place of a complete one.
+"""
+from __future__ import annotations
+
+import csv
+import dataclasses
+import io
+import json
+import logging
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any, Iterable, Mapping, Sequence
+
+import numpy as np
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["to_jsonable", "write_json", "write_csv", "markdown_table"]
+
+
+def to_jsonable(obj: Any, _where: str = "obj") -> Any:
+    """Convert ``obj`` to plain JSON types.
+
+    numpy scalars and arrays become Python numbers and (nested) lists, NaN and +-inf become
+    ``None`` (JSON has no such numbers), paths become strings, tuples and sets lists,
+    dataclasses dicts; dict keys become strings.
+
+    Raises
+    ------
+    TypeError
+        For any other type, naming where in ``obj`` it sits.
+    """
+    if obj is None or isinstance(obj, (str, bool)):
+        return obj
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        x = float(obj)
+        return x if math.isfinite(x) else None
+    if isinstance(obj, np.ndarray):
+        if obj.dtype.kind not in "biuf":
+            raise TypeError(f"{_where}: cannot write an array of dtype {obj.dtype} to JSON")
+        if obj.dtype.kind == "f":
+            # object array so NaN/inf can become None without a Python loop per element
+            out = obj.astype(object)
+            out[~np.isfinite(obj)] = None
+            return out.tolist()
+        return obj.tolist()
+    if isinstance(obj, os.PathLike):
+        return os.fspath(obj)
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return to_jsonable({f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}, _where)
+    if isinstance(obj, Mapping):
+        out = {}
+        for k, v in obj.items():
+            if isinstance(k, str):
+                key = k
+            elif isinstance(k, (bool, int, float, np.generic)):
+                key = str(to_jsonable(k, f"{_where} key"))
+            else:
+                raise TypeError(f"{_where}: dict key {k!r} cannot be a JSON key")
+            out[key] = to_jsonable(v, f"{_where}[{k!r}]")
+        return out
+    if isinstance(obj, (list, tuple, set, frozenset)):
+        items = sorted(obj, key=repr) if isinstance(obj, (set, frozenset)) else obj
+        return [to_jsonable(v, f"{_where}[{i}]") for i, v in enumerate(items)]
+    raise TypeError(f"{_where}: cannot write {type(obj).__name__} to JSON")
+
+
+def _atomic_write_text(path: Path, text: str) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
+            fh.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+    return path
+
+
+def write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> Path:
+    """Write ``obj`` as JSON atomically (see :func:`to_jsonable` for the conversions).
+
+    Parameters
+    ----------
+    path : path-like
+    obj : JSON-like object, possibly holding numpy scalars/arrays, NaN, paths
+    indent : int, default 2
+
+    Returns
+    -------
+    Path
+    """
+    text = json.dumps(to_jsonable(obj), indent=indent, allow_nan=False) + "\n"
+    out = _atomic_write_text(Path(path), text)
+    logger.debug("wrote %s", out)
+    return out
+
+
+def _columns(rows: Sequence[Mapping], columns: Sequence[str] | None) -> list[str]:
+    if columns is not None:
+        return list(columns)
+    seen: dict[str, None] = {}
+    for row in rows:
+        for k in row:
+            seen.setdefault(k, None)
+    return list(seen)
+
+
+def _csv_cell(v: Any) -> str:
+    if v is None:
+        return ""
+    if isinstance(v, (bool, np.bool_)):
+        return str(bool(v))
+    if isinstance(v, (int, np.integer)):
+        return str(int(v))
+    if isinstance(v, (float, np.floating)):
+        x = float(v)
+        return "" if math.isnan(x) else repr(x)  # repr: shortest round-tripping form
+    return str(v)
+
+
+def write_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]],
+              columns: Sequence[str] | None = None) -> Path:
+    """Write rows (dicts) as a CSV table atomically.
+
+    Parameters
+    ----------
+    path : path-like
+    rows : iterable of mapping
+        One dict per row; a missing key leaves the cell empty.
+    columns : sequence of str, optional
+        Column order; default: the keys in order of first appearance.
+
+    Returns
+    -------
+    Path
+
+    Notes
+    -----
+    Floats are written at full precision (``repr``); NaN and None as an empty cell (read
+    back as NaN by pandas).
+    """
+    rows = list(rows)
+    cols = _columns(rows, columns)
+    buf = io.StringIO()
+    writer = csv.writer(buf, lineterminator="\n")
+    if cols:
+        writer.writerow(cols)
+    for row in rows:
+        writer.writerow([_csv_cell(row.get(c)) for c in cols])
+    return _atomic_write_text(Path(path), buf.getvalue())
+
+
+def _is_number(v: Any) -> bool:
+    return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+
+
+def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | None = None,
+                   floatfmt: str = ".3f") -> str:
+    """Format rows (dicts) as a GitHub Markdown table.
+
+    Parameters
+    ----------
+    rows : sequence of mapping
+    columns : sequence of str, optional
+        Column order; default: keys in order of first appearance.
+    floatfmt : str, default ".3f"
+        Format spec for floats; NaN prints as ``n/a``, integers unchanged.
+
+    Returns
+    -------
+    str
+        Header, separator (numeric columns right-aligned) and one line per row, ending with
+        a newline; ``""`` if there are no columns.
+    """
+    rows = list(rows)
+    cols = _columns(rows, columns)
+    if not cols:
+        return ""
+
+    def fmt(v: Any) -> str:
+        if v is None:
+            return ""
+        if isinstance(v, (float, np.floating)):
+            x = float(v)
+            return "n/a" if math.isnan(x) else format(x, floatfmt)
+        if isinstance(v, (np.integer, np.bool_)):
+            v = v.item()
+        return str(v).replace("|", "\\|").replace("\n", " ")
+
+    numeric = [
+        bool(rows) and all(_is_number(r.get(c)) or r.get(c) is None for r in rows)
+        and any(_is_number(r.get(c)) for r in rows)
+        for c in cols
+    ]
+    lines = ["| " + " | ".join(fmt(c) for c in cols) + " |",
+             "|" + "|".join("---:" if n else "---" for n in numeric) + "|"]
+    for r in rows:
+        lines.append("| " + " | ".join(fmt(r.get(c)) for c in cols) + " |")
+    return "\n".join(lines) + "\n"
