@@ -1,0 +1,610 @@
+"""Chow-Liu tree over binary word observations (Chow & Liu 1968; openFABMAP ``chowliutree.cpp``).
+
+The tree approximates the joint distribution of the V binary observation variables by the
+maximum-mutual-information spanning tree: p(Z) = p(z_root) * prod_q p(z_q | z_parent(q)).
+FAB-MAP (:mod:`fabplace.fabmap`) conditions each word on its parent in this tree.
+"""
+from __future__ import annotations
+
+import logging
+import os
+import time
+from collections import deque
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+from sklearn.base import BaseEstimator
+
+from ._kernels.mutual_info import _mutual_information_inplace_jit
+from .exceptions import FormatError, NotFittedError
+from .io import load_npz, save_npz
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["ChowLiuTree", "mutual_information"]
+
+FORMAT_VERSION = 1
+_KIND = "chow_liu_tree"
+# networkx builds a Python object per candidate edge: ~15 s and ~1 GB at V = 2000.
+_NETWORKX_MAX_WORDS = 500
+# rows per float32 block of X^T X: counts stay exact (< 2**24) and the block stays small
+_BLOCK_ELEMENTS = 1 << 23
+
+
+# --------------------------------------------------------------------------------------
+# validation shared with fabplace.fabmap
+def _check_binary(X, *, name="X", allow_sparse=False, allow_1d=False, n_words=None,
+                  words_name="the tree"):
+    """Validate a binary observation matrix and coerce it once.
+
+    Parameters
+    ----------
+    X : array-like or scipy.sparse matrix, shape (n, V) (or (V,) if ``allow_1d``)
+        Values must be 0/1 (bool or any integer/float dtype holding only 0 and 1).
+    name : str
+        Name used in error messages.
+    allow_sparse : bool
+        Return sparse input as CSR with uint8 data instead of densifying it.
+    allow_1d : bool
+        Accept one observation of shape (V,) and return it as (1, V).
+    n_words : int, optional
+        Required number of columns.
+    words_name : str
+        What ``n_words`` belongs to, for the mismatch message.
+
+    Returns
+    -------
+    ndarray of uint8, C-contiguous, shape (n, V), or scipy.sparse.csr_matrix
+    """
+    if sp.issparse(X):
+        X = sp.csr_matrix(X, copy=True)
+        X.sum_duplicates()
+        if X.ndim != 2:
+            raise ValueError(f"{name} must be 2-D, got shape {X.shape}")
+        data = X.data
+        if not (np.issubdtype(data.dtype, np.number) or data.dtype == bool) or np.iscomplexobj(data):
+            raise TypeError(f"{name} has dtype {data.dtype}; expected a binary (bool/int/float) matrix")
+        if data.dtype.kind == "f" and not np.all(np.isfinite(data)):
+            raise ValueError(f"{name} contains NaN or inf; observations must be 0/1")
+        if data.size and not np.all((data == 0) | (data == 1)):
+            bad = np.unique(data[(data != 0) & (data != 1)])[:5]
+            raise ValueError(f"{name} must be binary (0/1), found values {bad.tolist()}; "
+                             "binarise it first (e.g. X > 0)")
+        X.data = data.astype(np.uint8)
+        X.eliminate_zeros()
+        if not allow_sparse:
+            X = np.ascontiguousarray(X.toarray(), dtype=np.uint8)
+    else:
+        X = np.asarray(X)
+        if X.dtype == object or X.dtype.kind not in "biuf":
+            raise TypeError(f"{name} has dtype {X.dtype}; expected a binary (bool/int/float) array")
+        if X.ndim == 1 and allow_1d:
+            X = X[None, :]
+        if X.ndim != 2:
+            expect = "(n, V) or (V,)" if allow_1d else "(n, V)"
+            raise ValueError(f"{name} must have shape {expect}, got shape {X.shape}")
+        if X.dtype == bool:
+            X = X.view(np.uint8)
+        elif X.size:
+            if X.dtype.kind == "f" and not np.all(np.isfinite(X)):
+                raise ValueError(f"{name} contains NaN or inf; observations must be 0/1")
+            if X.dtype == np.uint8:
+                ok = X.max() <= 1
+            else:
+                ok = np.all((X == 0) | (X == 1))
+            if not ok:
+                bad = np.unique(X[(X != 0) & (X != 1)])[:5]
+                raise ValueError(f"{name} must be binary (0/1), found values {bad.tolist()}; "
+                                 "binarise it first (e.g. X > 0)")
+        X = np.ascontiguousarray(X, dtype=np.uint8)
+    if n_words is not None and X.shape[1] != n_words:
+        raise ValueError(f"{name}: observation has {X.shape[1]} columns but {words_name} has "
+                         f"{n_words} words")
+    return X
+
+
+def _cooccurrence(X):
+    """Return (C, n1): C (V, V) float64 with C[a, b] = #rows with a and b both 1; n1 = diag."""
+    n, V = X.shape
+    if sp.issparse(X):
+        Xf = X.astype(np.float64)
+        C = np.ascontiguousarray((Xf.T @ Xf).toarray(), dtype=np.float64)
+    else:
+        C = np.zeros((V, V), dtype=np.float64)
+        block = max(1, min(4096, _BLOCK_ELEMENTS // max(V, 1)))
+        for start in range(0, n, block):
+            B = X[start:start + block].astype(np.float32)
+            C += B.T @ B  # float32 GEMM is exact for counts < 2**24
+    n1 = np.diagonal(C).copy()
+    return C, n1
+
+
+def _mi_from_counts(C, n1, n_samples):
+    """Overwrite the co-occurrence matrix ``C`` with mutual information (numba kernel)."""
+    return _mutual_information_inplace_jit(C, np.ascontiguousarray(n1, dtype=np.float64),
+                                           float(n_samples))
+
+
+def mutual_information(X) -> np.ndarray:
+    """Pairwise mutual information of binary variables.
+
+    Parameters
+    ----------
+    X : array-like of {0, 1} or scipy.sparse matrix, shape (N, V)
+        Observations (rows) of V binary variables (columns).
+
+    Returns
+    -------
+    ndarray of float64, shape (V, V)
+        MI_ab = sum_{s,t} p_st ln(p_st / (p_s p_t)) in nats from raw frequencies (0 ln 0 = 0);
+        symmetric, zero diagonal, clipped at 0.
+
+    Notes
+    -----
+    Counts come from one product XᵀX (ALGORITHMS.md section 9); openFABMAP mixes raw joints with
+    smoothed marginals, which can give values slightly below 0; fabplace does not.
+    """
+    X = _check_binary(X, allow_sparse=True)
+    n = X.shape[0]
+    if n == 0:
+        raise ValueError("X has no rows; mutual information needs at least one observation")
+    C, n1 = _cooccurrence(X)
+    return _mi_from_counts(C, n1, n)
+
+
+def _edge_cooccurrence(X, child, parent):
+    """#rows where both child[k] and parent[k] are 1, for each k."""
+    if child.size == 0:
+        return np.zeros(0, dtype=np.float64)
+    if sp.issparse(X):
+        Xc = X.tocsc()
+        both = Xc[:, child].multiply(Xc[:, parent])
+        return np.asarray(both.sum(axis=0), dtype=np.float64).ravel()
+    out = np.empty(child.size, dtype=np.float64)
+    step = max(1, _BLOCK_ELEMENTS // max(X.shape[0], 1))
+    for s in range(0, child.size, step):
+        c, p = child[s:s + step], parent[s:s + step]
+        out[s:s + step] = np.count_nonzero(X[:, c] & X[:, p], axis=0)
+    return out
+
+
+# --------------------------------------------------------------------------------------
+# spanning forest
+def _spanning_forest_networkx(MI, threshold):
+    import networkx as nx
+
+    V = MI.shape[0]
+    G = nx.Graph()
+    G.add_nodes_from(range(V))
+    a, b = np.nonzero(np.triu(MI >= threshold, 1))
+    G.add_weighted_edges_from(zip(a.tolist(), b.tolist(), MI[a, b].tolist()))
+    T = nx.maximum_spanning_tree(G, weight="weight", algorithm="kruskal")
+    edges = np.array(sorted((min(u, v), max(u, v)) for u, v in T.edges()), dtype=np.int64)
+    return edges.reshape(-1, 2)
+
+
+def _spanning_forest_scipy(MI, threshold):
+    from scipy.sparse.csgraph import minimum_spanning_tree
+
+    # scipy reads 0 as "no edge": shift so every kept pair has a positive weight
+    offset = float(MI.max()) + 1e-9
+    W = np.triu(offset - MI, 1)
+    if threshold > 0:
+        W[np.triu(MI < threshold, 1)] = 0.0
+    # pass CSR, not the dense array: scipy's dense path masks values within 1e-8 of 0
+    # (np.ma.masked_values), which would silently drop the highest-MI edges (weight ~1e-9)
+    T = minimum_spanning_tree(sp.csr_matrix(W)).tocoo()
+    a = np.minimum(T.row, T.col).astype(np.int64)
+    b = np.maximum(T.row, T.col).astype(np.int64)
+    edges = np.stack([a, b], axis=1)
+    return edges[np.lexsort((edges[:, 1], edges[:, 0]))]
+
+
+def _orient(V, edges, edge_weight):
+    """Root each component and orient its edges by BFS.
+
+    Root of a component = the smaller endpoint of its highest-weight edge (ties: the
+    lexicographically first edge); components are visited in order of that edge, then the
+    isolated nodes in index order. Returns (parent (V,) int64 with -1 for roots, order (V,)).
+    """
+    adj = [[] for _ in range(V)]
+    for a, b in edges.tolist():
+        adj[a].append(b)
+        adj[b].append(a)
+    for lst in adj:
+        lst.sort()
+    parent = np.full(V, -1, dtype=np.int64)
+    seen = np.zeros(V, dtype=bool)
+    order = []
+    if len(edges):
+        rank = np.lexsort((edges[:, 1], edges[:, 0], -np.asarray(edge_weight)))
+        roots = [int(edges[k, 0]) for k in rank]
+    else:
+        roots = []
+    for r in roots + list(range(V)):
+        if seen[r]:
+            continue
+        seen[r] = True
+        queue = deque([r])
+        while queue:
+            u = queue.popleft()
+            order.append(u)
+            for w in adj[u]:
+                if not seen[w]:
+                    seen[w] = True
+                    parent[w] = u
+                    queue.append(w)
+    return parent, np.asarray(order, dtype=np.int64)
+
+
+def _bfs_order(parent):
+    """BFS order of a parent array (-1 = root); raises ValueError on a cycle."""
+    V = parent.size
+    children = [[] for _ in range(V)]
+    roots = []
+    for q, p in enumerate(parent.tolist()):
+        if p < 0:
+            roots.append(q)
+        else:
+            children[p].append(q)
+    order = []
+    queue = deque(roots)
+    while queue:
+        u = queue.popleft()
+        order.append(u)
+        queue.extend(children[u])
+    if len(order) != V:
+        on_cycle = sorted(set(range(V)) - set(order))[:10]
+        raise ValueError(f"parents do not form a tree/forest: words {on_cycle} lie on or below a "
+                         "cycle (every word must reach a root by following parents)")
+    return np.asarray(order, dtype=np.int64)
+
+
+def _smoothed(count, total, eps):
+    """(1 - 2 eps) count / total + eps, and eps where total == 0 (openFABMAP's rule)."""
+    count = np.asarray(count, dtype=np.float64)
+    total = np.asarray(total, dtype=np.float64)
+    out = np.full(np.broadcast(count, total).shape, eps, dtype=np.float64)
+    ok = total > 0
+    # same operation order as openFABMAP: (0.98 * count) / total + 0.01
+    out[ok] = ((1.0 - 2.0 * eps) * count[ok]) / total[ok] + eps
+    return out
+
+
+def _check_prob(name, a, V):
+    a = np.asarray(a)
+    if a.dtype == object or a.dtype.kind not in "biuf":
+        raise TypeError(f"{name} has dtype {a.dtype}; expected floats")
+    a = np.ascontiguousarray(a, dtype=np.float64)
+    if a.shape != (V,):
+        raise ValueError(f"{name} must have shape ({V},), got {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+    if np.any((a < 0) | (a > 1)):
+        raise ValueError(f"{name} must lie in [0, 1]; found values in [{a.min()}, {a.max()}]")
+    return a
+
+
+# --------------------------------------------------------------------------------------
+class ChowLiuTree(BaseEstimator):
+    """Chow-Liu tree (maximum mutual-information spanning tree) over binary observations.
+
+    Parameters
+    ----------
+    smoothing_eps : float, default=0.01
+        Probabilities are smoothed as (1 - 2 eps) n / t + eps (openFABMAP: 0.98 n / t + 0.01),
+        so they lie in [eps, 1 - eps]. A conditional whose parent state never occurs is eps.
+        0 gives raw frequencies (then the joint is a proper, root-invariant distribution).
+    info_threshold : float, default=0.0
+        Word pairs with mutual information strictly below this are not candidate edges
+        (openFABMAP's ``LowerInfoBound``, e.g. 0.0005). Above 0 the result may be a forest.
+    mst_backend : {"auto", "networkx", "scipy"}, default="auto"
+        "networkx": ``networkx.maximum_spanning_tree`` (Kruskal) on the complete graph;
+        "scipy": ``scipy.sparse.csgraph.minimum_spanning_tree`` on (max MI + 1e-9) - MI;
+        "auto": networkx for V <= 500, else scipy (networkx takes ~9 s at V = 1500, scipy 0.5 s). Ties may be broken differently.
+
+    Attributes
+    ----------
+    parent_ : ndarray of int64, shape (V,)
+        Parent word of each word, -1 for a root.
+    p_ : ndarray of float64, shape (V,)
+        p(z_q = 1).
+    p_given_parent_present_ : ndarray of float64, shape (V,)
+        p(z_q = 1 | z_parent = 1); equals ``p_`` for roots.
+    p_given_parent_absent_ : ndarray of float64, shape (V,)
+        p(z_q = 1 | z_parent = 0); equals ``p_`` for roots.
+    order_ : ndarray of int64, shape (V,)
+        Breadth-first order, parents before children.
+    edge_mi_ : ndarray of float64, shape (V,)
+        Mutual information (nats) of the edge (q, parent_[q]); 0 for roots, NaN when the tree
+        was built from arrays (unknown).
+    n_words_ : int
+        V.
+    n_samples_ : int
+        Number of training rows (0 when built from arrays).
+
+    Notes
+    -----
+    Root of each component: the smaller endpoint of its highest-MI edge (openFABMAP's rule),
+    chosen because the smoothed joint is not root-invariant. The V x V mutual-information
+    matrix is not kept; use :func:`mutual_information` to get it.
+    """
+
+    def __init__(self, *, smoothing_eps=0.01, info_threshold=0.0, mst_backend="auto"):
+        self.smoothing_eps = smoothing_eps
+        self.info_threshold = info_threshold
+        self.mst_backend = mst_backend
+
+    # ----------------------------------------------------------------------------------
+    def _validate_params(self):
+        eps = self.smoothing_eps
+        if isinstance(eps, bool) or not isinstance(eps, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(eps) or not 0.0 <= eps < 0.5:
+            raise ValueError(f"smoothing_eps must be a float in [0, 0.5), got {eps!r}")
+        thr = self.info_threshold
+        if isinstance(thr, bool) or not isinstance(thr, (int, float, np.floating, np.integer)) \
+                or not np.isfinite(thr) or thr < 0:
+            raise ValueError(f"info_threshold must be a finite float >= 0, got {thr!r}")
+        if self.mst_backend not in ("auto", "networkx", "scipy"):
+            raise ValueError(f"mst_backend must be 'auto', 'networkx' or 'scipy', got "
+                             f"{self.mst_backend!r}")
+
+    def fit(self, X, y=None) -> "ChowLiuTree":
+        """Learn the tree from training observations.
+
+        Parameters
+        ----------
+        X : array-like of {0, 1} or scipy.sparse matrix, shape (N, V)
+            Training observations, N >= 2, V >= 2.
+        y : ignored
+
+        Returns
+        -------
+        self
+        """
+        self._validate_params()
+        X = _check_binary(X, allow_sparse=True)
+        n, V = X.shape
+        if n < 2:
+            raise ValueError(f"X has {n} row(s); a Chow-Liu tree needs at least 2 observations")
+        if V < 2:
+            raise ValueError(f"X has {V} column(s); a Chow-Liu tree needs at least 2 words")
+        t0 = time.perf_counter()
+        C, n1 = _cooccurrence(X)
+        MI = _mi_from_counts(C, n1, n)  # C is overwritten
+        backend = self.mst_backend
+        if backend == "auto":
+            backend = "networkx" if V <= _NETWORKX_MAX_WORDS else "scipy"
+        thr = float(self.info_threshold)
+        if backend == "networkx":
+            edges = _spanning_forest_networkx(MI, thr)
+        else:
+            edges = _spanning_forest_scipy(MI, thr)
+        weights = MI[edges[:, 0], edges[:, 1]] if len(edges) else np.zeros(0)
+        parent, order = _orient(V, edges, weights)
+        child = np.flatnonzero(parent >= 0)
+        par = parent[child]
+        edge_mi = np.zeros(V, dtype=np.float64)
+        edge_mi[child] = MI[child, par]
+        del MI, C
+
+        eps = float(self.smoothing_eps)
+        n11 = _edge_cooccurrence(X, child, par)
+        p = _smoothed(n1, float(n), eps)
+        c1 = p.copy()
+        c0 = p.copy()
+        c1[child] = _smoothed(n11, n1[par], eps)
+        c0[child] = _smoothed(n1[child] - n11, n - n1[par], eps)
+
+        self.parent_ = parent
+        self.p_ = p
+        self.p_given_parent_present_ = c1
+        self.p_given_parent_absent_ = c0
+        self.order_ = order
+        self.edge_mi_ = edge_mi
+        self.n_words_ = int(V)
+        self.n_samples_ = int(n)
+        logger.debug("Chow-Liu tree: %d words, %d rows, %d edges (%s) in %.3f s", V, n,
+                     child.size, backend, time.perf_counter() - t0)
+        return self
+
+    # ----------------------------------------------------------------------------------
+    def _check_fitted(self):
+        if not hasattr(self, "parent_"):
+            raise NotFittedError(
+                "This ChowLiuTree instance is not fitted yet. Call 'fit' with training "
+                "observations, or build one with from_arrays/from_openfabmap/load.")
+
+    @property
+    def n_edges_(self) -> int:
+        """Number of tree edges (V - number of roots)."""
+        self._check_fitted()
+        return int(np.count_nonzero(self.parent_ >= 0))
+
+    @classmethod
+    def _from_validated(cls, parent, p, c1, c0, *, order, edge_mi, n_samples, params=None):
+        tree = cls(**(params or {}))
+        tree.parent_ = parent
+        tree.p_ = p
+        tree.p_given_parent_present_ = c1
+        tree.p_given_parent_absent_ = c0
+        tree.order_ = order
+        tree.edge_mi_ = edge_mi
+        tree.n_words_ = int(parent.size)
+        tree.n_samples_ = int(n_samples)
+        return tree
+
+    @classmethod
+    def from_arrays(cls, parent, p, p_given_parent_present, p_given_parent_absent) -> "ChowLiuTree":
+        """Build a fitted tree from its four arrays.
+
+        Parameters
+        ----------
+        parent : array-like of int, shape (V,)
+            Parent of each word, -1 for roots; must form a tree or forest.
+        p, p_given_parent_present, p_given_parent_absent : array-like of float, shape (V,)
+            p(z=1), p(z=1 | z_parent=1), p(z=1 | z_parent=0), all in [0, 1].
+
+        Returns
+        -------
+        ChowLiuTree
+            With ``edge_mi_`` NaN for non-roots and ``n_samples_ = 0`` (unknown).
+        """
+        par = np.asarray(parent)
+        if par.ndim != 1:
+            raise ValueError(f"parent must be 1-D, got shape {par.shape}")
+        if par.dtype.kind == "f":
+            if not np.all(np.isfinite(par)) or np.any(par != np.round(par)):
+                raise ValueError("parent must hold integer word indices")
+        elif par.dtype.kind not in "iu":
+            raise TypeError(f"parent has dtype {par.dtype}; expected integers")
+        par = par.astype(np.int64)
+        V = par.size
+        if V < 1:
+            raise ValueError("parent is empty; a tree needs at least one word")
+        if np.any((par < -1) | (par >= V)):
+            raise ValueError(f"parent indices must be -1 (root) or in [0, {V}); found range "
+                             f"[{par.min()}, {par.max()}]")
+        if np.any(par == np.arange(V)):
+            raise ValueError("a word cannot be its own parent in from_arrays (use -1 for roots; "
+                             "from_openfabmap accepts openFABMAP's self-parent convention)")
+        order = _bfs_order(par)
+        p = _check_prob("p", p, V)
+        c1 = _check_prob("p_given_parent_present", p_given_parent_present, V)
+        c0 = _check_prob("p_given_parent_absent", p_given_parent_absent, V)
+        edge_mi = np.where(par >= 0, np.nan, 0.0)
+        return cls._from_validated(par, p, c1, c0, order=order, edge_mi=edge_mi, n_samples=0)
+
+    @classmethod
+    def from_openfabmap(cls, array) -> "ChowLiuTree":
+        """Build a fitted tree from openFABMAP's (4, V) matrix.
+
+        Parameters
+        ----------
+        array : array-like of float, shape (4, V)
+            Row 0 = parent index (a root is its own parent), rows 1-3 = p(z=1),
+            p(z=1 | z_parent=1), p(z=1 | z_parent=0).
+
+        Returns
+        -------
+        ChowLiuTree
+        """
+        a = np.asarray(array)
+        if a.dtype == object or a.dtype.kind not in "biuf":
+            raise TypeError(f"array has dtype {a.dtype}; expected floats")
+        a = a.astype(np.float64)
+        if a.ndim != 2 or a.shape[0] != 4:
+            raise ValueError(f"an openFABMAP tree has shape (4, V), got {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise ValueError("openFABMAP tree contains NaN or inf")
+        V = a.shape[1]
+        par = a[0]
+        if np.any(par != np.round(par)) or np.any((par < 0) | (par >= V)):
+            raise ValueError(f"row 0 must hold integer parent indices in [0, {V})")
+        par = par.astype(np.int64)
+        par[par == np.arange(V)] = -1
+        return cls.from_arrays(par, a[1], a[2], a[3])
+
+    def to_openfabmap(self) -> np.ndarray:
+        """Return openFABMAP's (4, V) float64 tree matrix (a root is its own parent)."""
+        self._check_fitted()
+        V = self.n_words_
+        par = np.where(self.parent_ >= 0, self.parent_, np.arange(V))
+        return np.stack([par.astype(np.float64), self.p_, self.p_given_parent_present_,
+                         self.p_given_parent_absent_])
+
+    def to_networkx(self):
+        """Return the tree as a ``networkx.DiGraph``.
+
+        Nodes 0..V-1 carry ``p``, ``p_given_parent_present``, ``p_given_parent_absent`` and
+        ``root`` (bool); edges parent -> child carry ``mi``, ``p_given_parent_present``,
+        ``p_given_parent_absent`` (of the child).
+        """
+        import networkx as nx
+
+        self._check_fitted()
+        G = nx.DiGraph()
+        for q in range(self.n_words_):
+            G.add_node(q, p=float(self.p_[q]),
+                       p_given_parent_present=float(self.p_given_parent_present_[q]),
+                       p_given_parent_absent=float(self.p_given_parent_absent_[q]),
+                       root=bool(self.parent_[q] < 0))
+        for q in np.flatnonzero(self.parent_ >= 0).tolist():
+            G.add_edge(int(self.parent_[q]), q, mi=float(self.edge_mi_[q]),
+                       p_given_parent_present=float(self.p_given_parent_present_[q]),
+                       p_given_parent_absent=float(self.p_given_parent_absent_[q]))
+        G.graph["roots"] = np.flatnonzero(self.parent_ < 0).tolist()
+        return G
+
+    def log_joint(self, X) -> np.ndarray:
+        """log p(Z) under the tree for each row.
+
+        Parameters
+        ----------
+        X : array-like of {0, 1}, shape (N, V) or (V,)
+
+        Returns
+        -------
+        ndarray of float64, shape (N,)
+            log p(z_root) + sum over non-roots of log p(z_q | z_parent(q)); -inf where a
+            factor is 0 (only possible without smoothing).
+        """
+        self._check_fitted()
+        Z = _check_binary(X, allow_1d=True, n_words=self.n_words_)
+        root = self.parent_ < 0
+        par = np.where(root, np.arange(self.n_words_), self.parent_)
+        zp = Z[:, par].astype(bool)
+        cond = np.where(zp, self.p_given_parent_present_, self.p_given_parent_absent_)
+        cond = np.where(root, self.p_, cond)
+        prob = np.where(Z.astype(bool), cond, 1.0 - cond)
+        with np.errstate(divide="ignore"):
+            return np.log(prob).sum(axis=1)
+
+    # ----------------------------------------------------------------------------------
+    def _arrays(self):
+        return {"parent": self.parent_, "p": self.p_,
+                "p_given_parent_present": self.p_given_parent_present_,
+                "p_given_parent_absent": self.p_given_parent_absent_,
+                "order": self.order_, "edge_mi": self.edge_mi_}
+
+    def _header_params(self):
+        return {"smoothing_eps": float(self.smoothing_eps),
+                "info_threshold": float(self.info_threshold),
+                "mst_backend": str(self.mst_backend), "n_samples": int(self.n_samples_)}
+
+    @classmethod
+    def _from_saved(cls, arrays, params, path, prefix=""):
+        try:
+            par = np.asarray(arrays[prefix + "parent"], dtype=np.int64)
+            tree = cls.from_arrays(par, arrays[prefix + "p"],
+                                   arrays[prefix + "p_given_parent_present"],
+                                   arrays[prefix + "p_given_parent_absent"])
+            V = tree.n_words_
+            order = np.asarray(arrays[prefix + "order"], dtype=np.int64)
+            edge_mi = np.asarray(arrays[prefix + "edge_mi"], dtype=np.float64)
+            if order.shape != (V,) or edge_mi.shape != (V,):
+                raise ValueError("order/edge_mi have the wrong shape")
+            tree.order_ = order
+            tree.edge_mi_ = edge_mi
+            tree.n_samples_ = int(params.get("n_samples", 0))
+            for key in ("smoothing_eps", "info_threshold", "mst_backend"):
+                if key in params:
+                    setattr(tree, key, params[key])
+        except (KeyError, ValueError, TypeError) as exc:
+            raise FormatError(f"{path}: invalid Chow-Liu tree ({exc})") from exc
+        return tree
+
+    def save(self, path: str | os.PathLike) -> Path:
+        """Save to ``path`` (.npz, kind "chow_liu_tree", format version 1); returns the path."""
+        self._check_fitted()
+        return save_npz(path, _KIND, self._arrays(), format_version=FORMAT_VERSION,
+                        params=self._header_params())
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "ChowLiuTree":
+        """Load a tree written by :meth:`save`."""
+        arrays, header = load_npz(path, _KIND, max_version=FORMAT_VERSION,
+                                  required=("parent", "p", "p_given_parent_present",
+                                            "p_given_parent_absent", "order", "edge_mi"))
+        return cls._from_saved(arrays, header["params"], path)
