@@ -28,7 +28,7 @@ from scipy.special import logsumexp
 
 from .fabmap import FabMap
 from .geometry import GeometricCheck, verify_pair
-from .posterior import log_posterior, smooth
+from .posterior import log_posterior, posterior
 
 logger = logging.getLogger(__name__)
 
@@ -236,8 +236,9 @@ class LoopClosureDetector:
             log_prior = self._motion_log_prior(n_places)
         else:
             log_prior = None
-        log_post = log_posterior(loglik[None, :], None if log_prior is None else log_prior[None, :])[0]
-        probs = smooth(np.exp(log_post)[None, :], self.fabmap.smoothing)[0]
+        lp_in = None if log_prior is None else log_prior[None, :]
+        log_post = log_posterior(loglik[None, :], lp_in)[0]
+        probs = posterior(loglik[None, :], lp_in, smoothing=self.fabmap.smoothing)[0]
         self._prev_log_post = log_post
         if n_places > 0:
             best = int(np.argmax(log_post[1:]))

@@ -12,7 +12,7 @@ import numpy as np
 from ..fabmap import FabMap
 from ..loop_closure import LoopClosureDetector, LoopClosureResult
 from ..geometry import verify_pair
-from ..posterior import log_posterior, smooth
+from ..posterior import log_posterior, posterior
 from ..progress import progress_bar
 from .metrics import (
     confidence,
@@ -212,7 +212,7 @@ def traverse_metrics(
     correct = detection_correct(best, gt)
     n_pos = int(gt.any(axis=1).sum())
     curve = precision_recall(scores, correct, n_pos)
-    probs = smooth(np.exp(lp), smoothing)
+    probs = posterior(log_likelihood, smoothing=smoothing)
     accepted = probs[np.arange(n), 1 + best] >= threshold
     if verified is not None:
         accepted &= verified
