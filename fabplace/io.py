@@ -143,7 +143,7 @@ def load_npz(
         data = np.load(path, allow_pickle=False)
         if not hasattr(data, "files"):
             raise FormatError(f"{path}: not an .npz archive (a bare .npy array?)")
-        with data:
+        with data:  # closes the archive on every path out, errors included
             names = list(data.files)
             if HEADER_KEY not in names:
                 raise FormatError(f"{path}: no fabplace header; not a fabplace file")

@@ -1,0 +1,190 @@
+"""Hamming-space kernels for binary (packed-bit) descriptors.
+
+Descriptors arrive as ``uint8`` packed bits (ORB: 32 bytes = 256 bits) and are viewed as
+rows of ``uint64`` words (zero-padded to a multiple of 8 bytes, which leaves Hamming
+distances unchanged). Every kernel is a plain Python function compiled with
+:func:`fabplace._kernels.jit`; ``kernel.py_func`` is the same code run by the interpreter
+(``prange`` is ``range`` there), which the tests compare against numpy references.
+
+Private: call through :class:`fabplace.vocabulary.Vocabulary`.
+"""
+import numpy as np
+from numba import prange, types
+from numba.extending import intrinsic, overload
+
+from . import jit
+
+_M1 = np.uint64(0x5555555555555555)
+_M2 = np.uint64(0x3333333333333333)
+_M4 = np.uint64(0x0F0F0F0F0F0F0F0F)
+_LOW7 = np.uint64(0x7F)
+
+
+def _popcount64(x):
+    """Number of set bits of a uint64.
+
+    Interpreted: SWAR bit counting without a multiply (so numpy never warns about
+    overflow). Compiled: the overload below emits LLVM ``ctpop`` (one POPCNT instruction).
+    """
+    x = x - ((x >> np.uint64(1)) & _M1)
+    x = (x & _M2) + ((x >> np.uint64(2)) & _M2)
+    x = (x + (x >> np.uint64(4))) & _M4
+    x = x + (x >> np.uint64(8))
+    x = x + (x >> np.uint64(16))
+    x = x + (x >> np.uint64(32))
+    return x & _LOW7
+
+
+@intrinsic
+def _ctpop_u64(typingctx, x):
+    if x != types.uint64:
+        return None
+
+    def codegen(context, builder, signature, args):
+        return builder.ctpop(args[0])
+
+    return types.uint64(types.uint64), codegen
+
+
+@overload(_popcount64, jit_options={"nogil": True})
+def _popcount64_compiled(x):
+    if isinstance(x, types.Integer):
+        def impl(x):
+            return _ctpop_u64(np.uint64(x))
+
+        return impl
+    return None
+
+
+def _hamming_row(X, i, C, j):
+    # Accumulate in uint64: mixing int64 and uint64 would promote to float64 in numba.
+    d = np.uint64(0)
+    for w in range(X.shape[1]):
+        d += _popcount64(X[i, w] ^ C[j, w])
+    return np.int64(d)
+
+
+_hamming_row = jit(_hamming_row)
+
+
+def _hamming_nearest(X, C, labels, dists):
+    """Nearest row of ``C`` for every row of ``X`` (Hamming; ties -> lowest index).
+
+    X : (N, W) uint64, C : (K, W) uint64, labels : (N,) int64 out, dists : (N,) int64 out.
+    """
+    n = X.shape[0]
+    k = C.shape[0]
+    for i in prange(n):
+        best = np.int64(-1)
+        best_d = np.int64(1 << 62)
+        for j in range(k):
+            d = np.int64(_hamming_row(X, i, C, j))
+            if d < best_d:  # strict: the first (lowest-index) minimum wins
+                best_d = d
+                best = j
+        labels[i] = best
+        dists[i] = best_d
+
+
+_hamming_nearest_parallel = jit(_hamming_nearest, parallel=True)
+_hamming_nearest = jit(_hamming_nearest)
+
+
+def _hamming_distances(X, C, out):
+    """Full distance matrix ``out[i, j] = popcount(X[i] ^ C[j])``; out : (N, K) int64."""
+    for i in prange(X.shape[0]):
+        for j in range(C.shape[0]):
+            out[i, j] = _hamming_row(X, i, C, j)
+
+
+_hamming_distances = jit(_hamming_distances)
+
+
+def _majority_update(X, labels, old_centres, counts):
+    """Bitwise majority of each cluster's members.
+
+    X : (N, W) uint64 members, labels : (N,) int64 in [0, K), old_centres : (K, W) uint64,
+    counts : (K,) int64 out (cluster sizes). Returns new centres (K, W) uint64: bit b of
+    centre c is 1 when more than half of c's members have it set, 0 when fewer, and the
+    old centre's bit on an exact tie (so a tie never moves a centre). Empty clusters keep
+    their old centre.
+    """
+    n, n_words = X.shape
+    k = old_centres.shape[0]
+    n_bits = n_words * 64
+    ones = np.zeros((k, n_bits), dtype=np.int64)
+    for c in range(k):
+        counts[c] = 0
+    for i in range(n):
+        c = labels[i]
+        counts[c] += 1
+        for w in range(n_words):
+            v = X[i, w]
+            base = w * 64
+            for b in range(64):
+                ones[c, base + b] += np.int64((v >> np.uint64(b)) & np.uint64(1))
+    centres = old_centres.copy()
+    for c in range(k):
+        m = counts[c]
+        if m == 0:
+            continue
+        for w in range(n_words):
+            word = np.uint64(0)
+            old = old_centres[c, w]
+            base = w * 64
+            for b in range(64):
+                twice = 2 * ones[c, base + b]
+                if twice > m:
+                    bit = np.uint64(1)
+                elif twice < m:
+                    bit = np.uint64(0)
+                else:
+                    bit = (old >> np.uint64(b)) & np.uint64(1)
+                word |= bit << np.uint64(b)
+            centres[c, w] = word
+    return centres
+
+
+_majority_update = jit(_majority_update)
+
+
+def _kmeanspp_hamming(X, k, first, uniforms):
+    """k-means++ seeding in Hamming space with D^2 weights.
+
+    X : (N, W) uint64, k : number of centres, first : index of the first centre,
+    uniforms : (k,) float64 pre-drawn uniforms in [0, 1) (so the caller owns the RNG).
+    Returns (k,) int64 row indices of X. When every remaining point coincides with a
+    chosen centre (all weights 0) the index ``int(u * N)`` is used.
+    """
+    n = X.shape[0]
+    chosen = np.empty(k, dtype=np.int64)
+    closest = np.empty(n, dtype=np.float64)
+    chosen[0] = first
+    for i in range(n):
+        d = np.float64(_hamming_row(X, i, X, first))
+        closest[i] = d * d
+    for c in range(1, k):
+        total = 0.0
+        for i in range(n):
+            total += closest[i]
+        if total <= 0.0:
+            idx = min(int(uniforms[c] * n), n - 1)
+        else:
+            target = uniforms[c] * total
+            acc = 0.0
+            idx = n - 1
+            for i in range(n):
+                acc += closest[i]
+                if acc > target and closest[i] > 0.0:
+                    idx = i
+                    break
+        chosen[c] = idx
+        for i in range(n):
+            d = np.float64(_hamming_row(X, i, X, idx))
+            d2 = d * d
+            if d2 < closest[i]:
+                closest[i] = d2
+    return chosen
+
+
+_kmeanspp_hamming = jit(_kmeanspp_hamming)

@@ -1,0 +1,414 @@
+"""Local features (keypoints + descriptors) from OpenCV's SIFT and ORB.
+
+Extractors follow the scikit-learn convention: ``__init__`` only stores parameters,
+which are validated when :meth:`extract` runs. The OpenCV detector is created per call
+(it costs well under a microsecond), so extractors hold no OpenCV object, pickle
+cleanly (Dask, multiprocessing) and are safe to share between threads.
+"""
+from __future__ import annotations
+
+import inspect
+import logging
+import numbers
+from dataclasses import dataclass
+from typing import Any
+
+import cv2
+import numpy as np
+
+from .exceptions import FabplaceError
+from .images import to_grey
+
+logger = logging.getLogger(__name__)
+
+__all__ = [
+    "Features",
+    "SiftExtractor",
+    "OrbExtractor",
+    "EXTRACTORS",
+    "make_extractor",
+    "extractor_from_params",
+]
+
+
+@dataclass(frozen=True, eq=False)
+class Features:
+    """Keypoints and descriptors of one image.
+
+    Parameters
+    ----------
+    keypoints : ndarray of float32, shape (N, 4)
+        Columns ``x, y, size, angle`` (pixels, pixels, pixels, degrees; OpenCV's
+        ``KeyPoint.pt``, ``.size`` and ``.angle``).
+    descriptors : ndarray, shape (N, D)
+        ``float32`` for real-valued descriptors (SIFT, D = 128) or ``uint8`` packed bits
+        for binary ones (ORB, D = 32 bytes = 256 bits).
+    binary : bool
+        True for packed binary descriptors (compared with the Hamming distance).
+
+    Notes
+    -----
+    Inputs are converted to C-contiguous float32 keypoints and float32 / uint8
+    descriptors; shapes are checked. ``N`` may be 0.
+    """
+
+    keypoints: np.ndarray
+    descriptors: np.ndarray
+    binary: bool = False
+
+    def __post_init__(self) -> None:
+        kp = np.ascontiguousarray(self.keypoints, dtype=np.float32)
+        if kp.ndim != 2 or kp.shape[1] != 4:
+            raise ValueError(
+                f"keypoints must have shape (N, 4) (x, y, size, angle); got {kp.shape}"
+            )
+        desc = np.asarray(self.descriptors)
+        if desc.ndim != 2:
+            raise ValueError(f"descriptors must have shape (N, D); got {desc.shape}")
+        if desc.shape[0] != kp.shape[0]:
+            raise ValueError(
+                f"{kp.shape[0]} keypoints but {desc.shape[0]} descriptors; they must match"
+            )
+        binary = bool(self.binary)
+        if binary:
+            if desc.dtype != np.uint8:
+                raise TypeError(
+                    f"binary descriptors must be uint8 packed bits; got dtype {desc.dtype}"
+                )
+            desc = np.ascontiguousarray(desc)
+        else:
+            if desc.dtype.kind not in "fiu" or desc.dtype == np.bool_:
+                raise TypeError(
+                    "real-valued descriptors must be numeric (stored as float32); "
+                    f"got dtype {desc.dtype}"
+                )
+            desc = np.ascontiguousarray(desc, dtype=np.float32)
+        object.__setattr__(self, "keypoints", kp)
+        object.__setattr__(self, "descriptors", desc)
+        object.__setattr__(self, "binary", binary)
+
+    @property
+    def n(self) -> int:
+        """Number of keypoints ``N``."""
+        return int(self.keypoints.shape[0])
+
+    @property
+    def descriptor_size(self) -> int:
+        """Descriptor length ``D`` (bytes for binary descriptors)."""
+        return int(self.descriptors.shape[1])
+
+    @classmethod
+    def empty(cls, descriptor_size: int, binary: bool) -> "Features":
+        """Features of an image without keypoints.
+
+        Parameters
+        ----------
+        descriptor_size : int
+            ``D``; the descriptor array has shape ``(0, D)``.
+        binary : bool
+            ``uint8`` descriptors if True, else ``float32``.
+
+        Returns
+        -------
+        Features
+            With ``n == 0``.
+        """
+        dtype = np.uint8 if binary else np.float32
+        return cls(
+            np.zeros((0, 4), np.float32), np.zeros((0, int(descriptor_size)), dtype), bool(binary)
+        )
+
+    def __eq__(self, other) -> bool:
+        # Content equality (the generated __eq__ would compare arrays element-wise).
+        if not isinstance(other, Features):
+            return NotImplemented
+        return (
+            self.binary == other.binary
+            and self.descriptors.dtype == other.descriptors.dtype
+            and np.array_equal(self.keypoints, other.keypoints)
+            and np.array_equal(self.descriptors, other.descriptors)
+        )
+
+    __hash__ = None  # mutable array contents: not hashable
+
+    def __repr__(self) -> str:
+        kind = "binary" if self.binary else "float"
+        return f"Features(n={self.n}, descriptor_size={self.descriptor_size}, {kind})"
+
+
+def _keypoints_to_array(keypoints) -> np.ndarray:
+    return np.array(
+        [(k.pt[0], k.pt[1], k.size, k.angle) for k in keypoints], dtype=np.float32
+    ).reshape(-1, 4)
+
+
+def _check_int(name: str, value, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer; got {value!r}")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}; got {value}")
+    return int(value)
+
+
+def _check_float(name: str, value, low: float, *, strict: bool = True) -> float:
+    if isinstance(value, bool) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number; got {value!r}")
+    value = float(value)
+    if not np.isfinite(value) or value < low or (strict and value == low):
+        op = ">" if strict else ">="
+        raise ValueError(f"{name} must be finite and {op} {low}; got {value}")
+    return value
+
+
+class _OpenCVExtractor:
+    """Common machinery of the OpenCV keypoint extractors."""
+
+    name: str = ""
+    binary: bool = False
+    descriptor_size: int = 0
+    descriptor_dtype: type = np.float32
+
+    @classmethod
+    def _param_names(cls) -> list[str]:
+        sig = inspect.signature(cls.__init__)
+        return [p for p in sig.parameters if p != "self"]
+
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
+        """Constructor parameters as a JSON-serialisable dict.
+
+        Returns
+        -------
+        dict
+            ``{name: value}``; ``type(self)(**params)`` rebuilds the extractor.
+        """
+        out: dict[str, Any] = {}
+        for p in self._param_names():
+            v = getattr(self, p)
+            if isinstance(v, numbers.Integral) and not isinstance(v, bool):
+                v = int(v)
+            elif isinstance(v, numbers.Real) and not isinstance(v, bool):
+                v = float(v)
+            out[p] = v
+        return out
+
+    def set_params(self, **params) -> "_OpenCVExtractor":
+        """Set constructor parameters (scikit-learn style); returns ``self``."""
+        valid = set(self._param_names())
+        for k, v in params.items():
+            if k not in valid:
+                raise ValueError(
+                    f"invalid parameter {k!r} for {type(self).__name__}; valid: {sorted(valid)}"
+                )
+            setattr(self, k, v)
+        return self
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+    def __eq__(self, other) -> bool:
+        return type(self) is type(other) and self.get_params() == other.get_params()
+
+    def __hash__(self) -> int:
+        return hash((type(self).__name__, tuple(sorted(self.get_params().items()))))
+
+    def _create(self):  # pragma: no cover - overridden
+        raise NotImplementedError
+
+    def extract(self, image) -> Features:
+        """Detect keypoints and compute their descriptors.
+
+        Parameters
+        ----------
+        image : array-like, shape (H, W) or (H, W, 3)
+            Any image :func:`fabplace.images.as_image` accepts; colour (RGB) is
+            converted to grey first, so colour and grey inputs give the same result.
+
+        Returns
+        -------
+        Features
+            ``keypoints`` (N, 4) float32 and ``descriptors`` (N, descriptor_size) of
+            ``descriptor_dtype``. A textureless image gives ``N == 0`` (never an error).
+        """
+        grey = to_grey(image)
+        detector = self._create()
+        keypoints, descriptors = detector.detectAndCompute(grey, None)
+        if descriptors is None or len(keypoints) == 0:
+            logger.debug(
+                "%s: no keypoints in a %dx%d image", self.name, grey.shape[1], grey.shape[0]
+            )
+            return Features.empty(self.descriptor_size, self.binary)
+        kp = _keypoints_to_array(keypoints)
+        desc = np.ascontiguousarray(descriptors, dtype=self.descriptor_dtype)
+        return Features(kp, desc, self.binary)
+
+
+class SiftExtractor(_OpenCVExtractor):
+    """SIFT keypoints with 128-D float32 descriptors (OpenCV ``cv2.SIFT``).
+
+    Parameters
+    ----------
+    n_features : int, default 0
+        Keep the best ``n_features`` keypoints by response; 0 keeps all.
+    n_octave_layers : int, default 3
+        Layers per octave of the difference-of-Gaussians pyramid.
+    contrast_threshold : float, default 0.04
+        Rejects weak extrema; larger gives fewer keypoints.
+    edge_threshold : float, default 10.0
+        Rejects edge-like extrema; larger gives more keypoints.
+    sigma : float, default 1.6
+        Gaussian blur of the base image.
+
+    Attributes
+    ----------
+    name : str
+        ``"sift"``.
+    binary : bool
+        False.
+    descriptor_size : int
+        128.
+    descriptor_dtype : type
+        ``numpy.float32``.
+    """
+
+    name = "sift"
+    binary = False
+    descriptor_size = 128
+    descriptor_dtype = np.float32
+
+    def __init__(
+        self,
+        n_features: int = 0,
+        *,
+        n_octave_layers: int = 3,
+        contrast_threshold: float = 0.04,
+        edge_threshold: float = 10.0,
+        sigma: float = 1.6,
+    ):
+        self.n_features = n_features
+        self.n_octave_layers = n_octave_layers
+        self.contrast_threshold = contrast_threshold
+        self.edge_threshold = edge_threshold
+        self.sigma = sigma
+
+    def _create(self):
+        if not hasattr(cv2, "SIFT_create"):
+            raise FabplaceError(
+                f"this OpenCV ({cv2.__version__}) has no cv2.SIFT_create; SIFT needs "
+                "opencv-python(-headless) >= 4.4 (pip install -U opencv-python-headless)"
+            )
+        return cv2.SIFT_create(
+            nfeatures=_check_int("n_features", self.n_features, 0),
+            nOctaveLayers=_check_int("n_octave_layers", self.n_octave_layers, 1),
+            contrastThreshold=_check_float(
+                "contrast_threshold", self.contrast_threshold, 0.0, strict=False
+            ),
+            edgeThreshold=_check_float("edge_threshold", self.edge_threshold, 0.0),
+            sigma=_check_float("sigma", self.sigma, 0.0),
+        )
+
+
+class OrbExtractor(_OpenCVExtractor):
+    """ORB keypoints with 256-bit binary descriptors (32 uint8 bytes; OpenCV ``cv2.ORB``).
+
+    Parameters
+    ----------
+    n_features : int, default 500
+        Maximum number of keypoints kept (best Harris score).
+    scale_factor : float, default 1.2
+        Pyramid decimation ratio, > 1.
+    n_levels : int, default 8
+        Number of pyramid levels.
+    edge_threshold : int, default 31
+        Border (pixels) where no keypoints are detected; should be >= ``patch_size``.
+    fast_threshold : int, default 20
+        FAST corner threshold.
+    patch_size : int, default 31
+        Size of the patch the descriptor is computed on.
+
+    Attributes
+    ----------
+    name : str
+        ``"orb"``.
+    binary : bool
+        True (compare with the Hamming distance).
+    descriptor_size : int
+        32 (bytes).
+    descriptor_dtype : type
+        ``numpy.uint8``.
+    """
+
+    name = "orb"
+    binary = True
+    descriptor_size = 32
+    descriptor_dtype = np.uint8
+
+    def __init__(
+        self,
+        n_features: int = 500,
+        *,
+        scale_factor: float = 1.2,
+        n_levels: int = 8,
+        edge_threshold: int = 31,
+        fast_threshold: int = 20,
+        patch_size: int = 31,
+    ):
+        self.n_features = n_features
+        self.scale_factor = scale_factor
+        self.n_levels = n_levels
+        self.edge_threshold = edge_threshold
+        self.fast_threshold = fast_threshold
+        self.patch_size = patch_size
+
+    def _create(self):
+        scale = _check_float("scale_factor", self.scale_factor, 1.0)
+        return cv2.ORB_create(
+            nfeatures=_check_int("n_features", self.n_features, 1),
+            scaleFactor=scale,
+            nlevels=_check_int("n_levels", self.n_levels, 1),
+            edgeThreshold=_check_int("edge_threshold", self.edge_threshold, 0),
+            firstLevel=0,
+            WTA_K=2,  # 2 keeps descriptors as plain bit strings (Hamming distance)
+            scoreType=cv2.ORB_HARRIS_SCORE,
+            patchSize=_check_int("patch_size", self.patch_size, 2),
+            fastThreshold=_check_int("fast_threshold", self.fast_threshold, 0),
+        )
+
+
+EXTRACTORS: dict[str, type[_OpenCVExtractor]] = {"sift": SiftExtractor, "orb": OrbExtractor}
+
+
+def make_extractor(name: str, **params) -> _OpenCVExtractor:
+    """Build an extractor by name.
+
+    Parameters
+    ----------
+    name : {"sift", "orb"}
+        Case-insensitive.
+    **params
+        Constructor parameters of that extractor (see :class:`SiftExtractor`,
+        :class:`OrbExtractor`).
+
+    Returns
+    -------
+    SiftExtractor or OrbExtractor
+
+    Raises
+    ------
+    ValueError
+        Unknown name (the message lists the choices) or unknown parameter.
+    """
+    key = str(name).strip().lower()
+    if key not in EXTRACTORS:
+        raise ValueError(f"unknown extractor {name!r}; choose one of {sorted(EXTRACTORS)}")
+    cls = EXTRACTORS[key]
+    valid = cls._param_names()
+    unknown = sorted(set(params) - set(valid))
+    if unknown:
+        raise ValueError(f"unknown parameter(s) {unknown} for {key!r}; valid: {valid}")
+    return cls(**params)
+
+
+def extractor_from_params(name: str, params: dict[str, Any] | None = None) -> _OpenCVExtractor:
+    """Rebuild an extractor from its name and :meth:`get_params` dict (e.g. from a file header)."""
+    return make_extractor(name, **dict(params or {}))

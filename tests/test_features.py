@@ -1,0 +1,195 @@
+"""Tests for fabplace.features: SIFT/ORB extraction and the Features container."""
+import json
+import pickle
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from fabplace.exceptions import FabplaceError
+from fabplace.features import (
+    Features,
+    OrbExtractor,
+    SiftExtractor,
+    extractor_from_params,
+    make_extractor,
+)
+from fabplace.images import read_image
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+LIP6 = DATA / "lip6-outdoor" / "images"
+
+EXTRACTORS = [SiftExtractor(), OrbExtractor()]
+IDS = ["sift", "orb"]
+
+
+def _texture(h=192, w=240, seed=0):
+    """Blurred noise: plenty of blob- and corner-like structure, no data files needed."""
+    rng = np.random.default_rng(seed)
+    img = rng.integers(0, 256, (h // 4, w // 4), dtype=np.uint8)
+    img = cv2.resize(img, (w, h), interpolation=cv2.INTER_CUBIC)
+    img = cv2.GaussianBlur(img, (0, 0), 1.0)
+    return np.stack([img, np.roll(img, 3, axis=1), img[::-1]], axis=2)  # RGB, channels differ
+
+
+def _lip6(name="outdoor_kennedylong_000000.png"):
+    path = LIP6 / name
+    if not path.exists():
+        pytest.skip(f"lip6-outdoor data not found at {LIP6}")
+    return read_image(path)
+
+
+# ----------------------------------------------------------------------------- Features
+def test_features_empty():
+    f = Features.empty(128, binary=False)
+    assert f.n == 0 and f.keypoints.shape == (0, 4) and f.descriptors.shape == (0, 128)
+    assert f.descriptors.dtype == np.float32 and not f.binary
+    g = Features.empty(32, binary=True)
+    assert g.descriptors.shape == (0, 32) and g.descriptors.dtype == np.uint8 and g.binary
+
+
+def test_features_validation():
+    kp = np.zeros((3, 4))
+    with pytest.raises(ValueError, match=r"\(N, 4\)"):
+        Features(np.zeros((3, 3)), np.zeros((3, 128)))
+    with pytest.raises(ValueError, match="3 keypoints but 2"):
+        Features(kp, np.zeros((2, 128)))
+    with pytest.raises(TypeError, match="uint8"):
+        Features(kp, np.zeros((3, 32), np.float32), binary=True)
+    f = Features(kp, np.zeros((3, 128), np.float64))
+    assert f.keypoints.dtype == np.float32 and f.descriptors.dtype == np.float32
+    with pytest.raises(Exception):  # frozen
+        f.binary = True
+    assert f == Features(kp, np.zeros((3, 128), np.float32))
+    assert f != Features(kp, np.ones((3, 128), np.float32))
+    assert pickle.loads(pickle.dumps(f)) == f
+
+
+# ----------------------------------------------------------------------------- extraction
+@pytest.mark.parametrize("ex", EXTRACTORS, ids=IDS)
+def test_uniform_image_gives_no_keypoints(ex):
+    for img in (np.full((120, 160), 128, np.uint8), np.zeros((120, 160, 3), np.uint8)):
+        f = ex.extract(img)
+        assert f.n == 0
+        assert f.keypoints.shape == (0, 4)
+        assert f.descriptors.shape == (0, ex.descriptor_size)
+        assert f.descriptors.dtype == ex.descriptor_dtype
+        assert f.binary == ex.binary
+
+
+@pytest.mark.parametrize("ex", EXTRACTORS, ids=IDS)
+def test_tiny_image_gives_no_keypoints(ex):
+    f = ex.extract(_texture(8, 8))
+    assert f.n == 0 and f.descriptors.shape == (0, ex.descriptor_size)
+
+
+@pytest.mark.parametrize("ex", EXTRACTORS, ids=IDS)
+def test_synthetic_texture_keypoints(ex):
+    img = _texture()
+    f = ex.extract(img)
+    assert f.n > 20
+    assert f.descriptors.shape == (f.n, ex.descriptor_size)
+    assert f.descriptors.dtype == ex.descriptor_dtype
+    h, w = img.shape[:2]
+    assert np.all((f.keypoints[:, 0] >= 0) & (f.keypoints[:, 0] < w))
+    assert np.all((f.keypoints[:, 1] >= 0) & (f.keypoints[:, 1] < h))
+    assert np.all(f.keypoints[:, 2] > 0)
+    # Same as calling OpenCV directly on the grey image.
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    kps, desc = ex._create().detectAndCompute(grey, None)
+    np.testing.assert_array_equal(f.descriptors, desc)
+    np.testing.assert_allclose(f.keypoints[:, :2], [k.pt for k in kps])
+
+
+def test_sift_on_lip6_image():
+    img = _lip6()
+    f = SiftExtractor().extract(img)
+    assert f.n > 50
+    assert f.descriptors.shape == (f.n, 128) and f.descriptors.dtype == np.float32
+    assert np.isfinite(f.descriptors).all()
+
+
+def test_orb_on_lip6_image():
+    img = _lip6()
+    f = OrbExtractor(n_features=300).extract(img)
+    assert 50 < f.n <= 300
+    assert f.descriptors.shape == (f.n, 32) and f.descriptors.dtype == np.uint8
+
+
+@pytest.mark.parametrize("ex", EXTRACTORS, ids=IDS)
+def test_colour_and_grey_give_same_keypoints(ex):
+    try:
+        img = _lip6()
+    except pytest.skip.Exception:
+        img = _texture()
+    grey = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    fc, fg = ex.extract(img), ex.extract(grey)
+    assert fc.n > 0
+    np.testing.assert_array_equal(fc.keypoints, fg.keypoints)
+    np.testing.assert_array_equal(fc.descriptors, fg.descriptors)
+    # BGR input is a different grey image, so RGB order really matters.
+    fb = ex.extract(np.ascontiguousarray(img[:, :, ::-1]))
+    assert fb.n != fc.n or not np.array_equal(fb.keypoints, fc.keypoints)
+
+
+@pytest.mark.parametrize("ex", EXTRACTORS, ids=IDS)
+def test_extraction_deterministic(ex):
+    img = _texture(seed=3)
+    a, b = ex.extract(img), ex.extract(img)
+    np.testing.assert_array_equal(a.keypoints, b.keypoints)
+    np.testing.assert_array_equal(a.descriptors, b.descriptors)
+
+
+def test_n_features_limits_count():
+    img = _texture()
+    n_all = SiftExtractor().extract(img).n
+    assert n_all > 30
+    assert SiftExtractor(n_features=10).extract(img).n <= 12  # OpenCV keeps ties at the cut
+    assert OrbExtractor(n_features=25).extract(img).n <= 25
+
+
+# ----------------------------------------------------------------------------- params, factory
+@pytest.mark.parametrize("ex", EXTRACTORS, ids=IDS)
+def test_params_roundtrip_and_pickle(ex):
+    params = ex.get_params()
+    assert json.loads(json.dumps(params)) == params
+    again = make_extractor(ex.name, **params)
+    assert again == ex and again.get_params() == params
+    assert extractor_from_params(ex.name, params) == ex
+    clone = pickle.loads(pickle.dumps(ex))
+    img = _texture()
+    np.testing.assert_array_equal(clone.extract(img).descriptors, ex.extract(img).descriptors)
+
+
+def test_attributes():
+    s, o = SiftExtractor(), OrbExtractor()
+    assert (s.name, s.binary, s.descriptor_size) == ("sift", False, 128)
+    assert s.descriptor_dtype == np.float32
+    assert (o.name, o.binary, o.descriptor_size) == ("orb", True, 32)
+    assert o.descriptor_dtype == np.uint8
+    assert s.get_params()["n_features"] == 0 and o.get_params()["n_features"] == 500
+
+
+def test_make_extractor_unknown_name_lists_choices():
+    with pytest.raises(ValueError, match=r"orb.*sift"):
+        make_extractor("surf")
+    assert isinstance(make_extractor("SIFT"), SiftExtractor)
+    with pytest.raises(ValueError, match="unknown parameter"):
+        make_extractor("orb", n_octave_layers=3)
+
+
+def test_invalid_params_raise_on_extract():
+    img = _texture()
+    with pytest.raises(ValueError, match="n_features"):
+        SiftExtractor(n_features=-1).extract(img)
+    with pytest.raises(ValueError, match="scale_factor"):
+        OrbExtractor(scale_factor=1.0).extract(img)
+    with pytest.raises(TypeError, match="n_levels"):
+        OrbExtractor(n_levels=2.5).extract(img)
+
+
+def test_missing_sift_is_clear_error(monkeypatch):
+    monkeypatch.delattr(cv2, "SIFT_create")
+    with pytest.raises(FabplaceError, match="SIFT_create"):
+        SiftExtractor().extract(_texture())
