@@ -91,6 +91,10 @@ def save_npz(
             np.savez_compressed(fh, **payload)
             fh.flush()
             os.fsync(fh.fileno())
+        # mkstemp creates 0600 files; give the model the usual permissions
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
         os.replace(tmp, path)
     except BaseException:
         try:

@@ -100,6 +100,9 @@ class LoopClosureDetector:
         RANSAC inliers needed to pass geometric verification.
     ratio : float, default 0.8
         Lowe ratio for descriptor matching.
+    verify_top_k : int, default 1
+        Geometric verification tries the ``verify_top_k`` most probable places in order
+        and keeps the first that passes (its own posterior is then the score).
     consistency : int, default 1
         Number of consecutive frames whose best places must agree (1 = off).
     consistency_tolerance : int, default 3
@@ -123,6 +126,7 @@ class LoopClosureDetector:
         geometric_verification: bool = False,
         min_inliers: int = 20,
         ratio: float = 0.8,
+        verify_top_k: int = 1,
         consistency: int = 1,
         consistency_tolerance: int = 3,
         motion_model: bool = False,
@@ -146,6 +150,9 @@ class LoopClosureDetector:
         self.geometric_verification = bool(geometric_verification)
         self.min_inliers = int(min_inliers)
         self.ratio = float(ratio)
+        if int(verify_top_k) < 1:
+            raise ValueError(f"verify_top_k must be >= 1, got {verify_top_k}")
+        self.verify_top_k = int(verify_top_k)
         self.consistency = int(consistency)
         self.consistency_tolerance = int(consistency_tolerance)
         self.motion_model = bool(motion_model)
@@ -242,24 +249,34 @@ class LoopClosureDetector:
         self._prev_log_post = log_post
         if n_places > 0:
             best = int(np.argmax(log_post[1:]))
-            lp_best = log_post[1 + best]
+        else:
+            best = -1
+        inference_ms = (time.perf_counter() - t0) * 1e3
+
+        geometric = None
+        verified = True
+        if best >= 0 and self.geometric_verification:
+            # try the most probable places in turn; the first that passes is the candidate
+            order = np.argsort(-log_post[1:], kind="stable")[: self.verify_top_k]
+            verified = False
+            for cand in order:
+                check = verify_pair(
+                    features, self._place_features[int(cand)], ratio=self.ratio,
+                    min_inliers=self.min_inliers, random_state=self.random_state,
+                )
+                if geometric is None or check.accepted:
+                    geometric, best = check, int(cand)
+                if check.accepted:
+                    verified = True
+                    break
+        if best >= 0:
             others = np.delete(log_post, 1 + best)
-            log_odds = float(lp_best - logsumexp(others)) if others.size else np.inf
+            log_odds = float(log_post[1 + best] - logsumexp(others)) if others.size else np.inf
             best_frame = self._place_first_frame[best]
             prob = float(probs[1 + best])
         else:
-            best, best_frame, prob, log_odds = -1, -1, 0.0, -np.inf
-        inference_ms = (time.perf_counter() - t0) * 1e3
-
-        score = log_odds
-        geometric = None
-        if best >= 0 and self.geometric_verification:
-            geometric = verify_pair(
-                features, self._place_features[best], ratio=self.ratio,
-                min_inliers=self.min_inliers, random_state=self.random_state,
-            )
-            if not geometric.accepted:
-                score = -np.inf
+            best_frame, prob, log_odds = -1, 0.0, -np.inf
+        score = log_odds if verified else -np.inf
         detection = bool(best >= 0 and prob >= self.threshold and score > -np.inf)
         consistent = None
         accepted = detection

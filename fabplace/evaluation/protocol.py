@@ -65,6 +65,7 @@ def build_detector(fabmap: FabMap, config: dict) -> LoopClosureDetector:
         geometric_verification=lc["geometric_verification"],
         min_inliers=lc["min_inliers"],
         ratio=lc["ratio"],
+        verify_top_k=lc["verify_top_k"],
         consistency=lc["consistency"],
         consistency_tolerance=lc["consistency_tolerance"],
         motion_model=lc["motion_model"],

@@ -1,0 +1,89 @@
+"""CLI smoke tests, in-process through fabplace.cli.main(argv)."""
+import json
+from importlib import resources
+from pathlib import Path
+
+import pytest
+
+from fabplace.cli import build_parser, main
+
+DEMO = Path(str(resources.files("fabplace") / "data" / "demo"))
+COMMANDS = ["demo", "evaluate", "run", "query", "features", "vocab", "tree", "train"]
+
+
+def test_help_lists_every_subcommand(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    text = capsys.readouterr().out
+    for cmd in COMMANDS:
+        assert cmd in text
+
+
+@pytest.mark.parametrize("cmd", COMMANDS)
+def test_subcommand_help(cmd, capsys):
+    with pytest.raises(SystemExit) as exc:
+        main([cmd, "--help"])
+    assert exc.value.code == 0
+    assert "usage: fabplace " + cmd in capsys.readouterr().out
+
+
+def test_no_command_prints_help(capsys):
+    assert main([]) == 0
+    assert "COMMAND" in capsys.readouterr().out
+
+
+def test_demo(tmp_path, capsys):
+    out = tmp_path / "demo"
+    assert main(["demo", "--out", str(out), "-q"]) == 0
+    text = capsys.readouterr().out
+    assert "recall_at_100_precision" in text
+    metrics = json.loads((out / "metrics.json").read_text())
+    for key in ("recall_at_100_precision", "average_precision", "n_queries", "median_ms_per_query", "config"):
+        assert key in metrics
+    assert metrics["n_queries"] == 48
+    # the sample's revisits are easy: the shipped model must find most of them
+    assert metrics["recall_at_100_precision"] >= 0.5
+    for name in ("pr_curve.png", "posterior_matrix.png", "detections.csv", "metrics.md", "metrics.csv"):
+        assert (out / name).stat().st_size > 0
+
+
+def test_evaluate_embedded_sample_without_gv(tmp_path, capsys):
+    out = tmp_path / "ev"
+    rc = main(["evaluate", str(DEMO), "--out", str(out), "--no-geometric", "--window", "10",
+               "--tolerance", "0", "--no-plots", "-q"])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["config"]["loop_closure"]["geometric_verification"] is False
+    assert m["match_tolerance_frames"] == 0
+    assert m["n_positives"] == 24
+    assert not (out / "pr_curve.png").exists()
+
+
+def test_run_then_query(tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main(["run", str(DEMO / "images"), "--out", str(out), "--window", "10", "-q"]) == 0
+    assert (out / "map.npz").exists() and (out / "detections.csv").exists()
+    capsys.readouterr()
+    img = sorted((DEMO / "images").iterdir())[30]
+    assert main(["query", str(img), "--map", str(out / "map.npz"), "--top", "3"]) == 0
+    res = json.loads(capsys.readouterr().out)
+    assert len(res["best"]) == 3
+    # the query image is in the map (run adds every frame): it must come first
+    assert res["best"][0]["frames"] == [30]
+
+
+def test_bad_dataset_is_a_clean_error(tmp_path, capsys):
+    (tmp_path / "ds").mkdir()
+    rc = main(["evaluate", str(tmp_path / "ds"), "--out", str(tmp_path / "o"), "-q"])
+    assert rc == 2
+    assert "dataset.json" in capsys.readouterr().err
+
+
+def test_bad_model_file_is_a_clean_error(tmp_path, capsys):
+    d = tmp_path / "models"
+    d.mkdir()
+    (d / "default.encoder.npz").write_bytes(b"not a zip")
+    rc = main(["evaluate", str(DEMO), "--out", str(tmp_path / "o"), "--models", str(d), "-q"])
+    assert rc == 2
+    assert "default.encoder.npz" in capsys.readouterr().err
