@@ -21,7 +21,7 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "geometric_verification": True,
         "min_inliers": 20,
         "ratio": 0.8,
-        "verify_top_k": 1,
+        "verify_top_k": 5,
         "consistency": 1,
         "consistency_tolerance": 3,
         "motion_model": False,

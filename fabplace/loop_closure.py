@@ -100,7 +100,7 @@ class LoopClosureDetector:
         RANSAC inliers needed to pass geometric verification.
     ratio : float, default 0.8
         Lowe ratio for descriptor matching.
-    verify_top_k : int, default 1
+    verify_top_k : int, default 5
         Geometric verification tries the ``verify_top_k`` most probable places in order
         and keeps the first that passes (its own posterior is then the score).
     consistency : int, default 1
@@ -126,7 +126,7 @@ class LoopClosureDetector:
         geometric_verification: bool = False,
         min_inliers: int = 20,
         ratio: float = 0.8,
-        verify_top_k: int = 1,
+        verify_top_k: int = 5,
         consistency: int = 1,
         consistency_tolerance: int = 3,
         motion_model: bool = False,

@@ -181,7 +181,7 @@ def traverse_metrics(
     *,
     smoothing: float,
     threshold: float,
-    verified: np.ndarray | None = None,
+    candidates: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """Accuracy, confidence and precision-recall for a query traverse.
 
@@ -194,36 +194,45 @@ def traverse_metrics(
         Posterior smoothing factor (for the probability threshold only).
     threshold : float
         Acceptance threshold on the smoothed posterior.
-    verified : bool ndarray of shape (n_query,), optional
-        Geometric verification of each query's best place; failures get score -inf.
+    candidates : int ndarray of shape (n_query,), optional
+        The detection of each query after geometric verification (-1 = every candidate
+        rejected). Default: the most probable place, unverified.
+
+    Notes
+    -----
+    ``accuracy`` (top-1) always uses the most probable place, before any verification.
+    The precision-recall ranking uses the log-odds of each query's detection.
     """
-    gt = np.asarray(ground_truth, dtype=bool)
-    lp = log_posterior(log_likelihood)
-    best = np.argmax(lp[:, 1:], axis=1)
-    n = lp.shape[0]
-    lp_best = lp[np.arange(n), 1 + best]
-    rest = lp.copy()
-    rest[np.arange(n), 1 + best] = -np.inf
     from scipy.special import logsumexp
 
-    log_odds = lp_best - logsumexp(rest, axis=1)
-    scores = log_odds.copy()
-    if verified is not None:
-        scores = np.where(verified, scores, -np.inf)
-    correct = detection_correct(best, gt)
+    gt = np.asarray(ground_truth, dtype=bool)
+    lp = log_posterior(log_likelihood)
+    n = lp.shape[0]
+    best = np.argmax(lp[:, 1:], axis=1)
+    det = best.copy() if candidates is None else np.asarray(candidates, dtype=np.int64)
+    if det.shape != (n,):
+        raise ValueError(f"candidates must have shape ({n},), got {det.shape}")
+    ok = det >= 0
+    safe = np.where(ok, det, 0)
+    lp_det = lp[np.arange(n), 1 + safe]
+    rest = lp.copy()
+    rest[np.arange(n), 1 + safe] = -np.inf
+    scores = np.where(ok, lp_det - logsumexp(rest, axis=1), -np.inf)
+    correct = detection_correct(det, gt)
     n_pos = int(gt.any(axis=1).sum())
     curve = precision_recall(scores, correct, n_pos)
     probs = posterior(log_likelihood, smoothing=smoothing)
-    accepted = probs[np.arange(n), 1 + best] >= threshold
-    if verified is not None:
-        accepted &= verified
+    accepted = ok & (probs[np.arange(n), 1 + safe] >= threshold)
     tp = int((accepted & correct).sum())
     conf = confidence(log_likelihood, gt, new_place_column=True)
     mc = median_confidence(conf)
+    conf_places = confidence(log_likelihood[:, 1:], gt, new_place_column=False)
+    mcp = median_confidence(conf_places)
     return {
         "accuracy": float(top1_accuracy(best, gt)),
         "median_confidence": float(mc["median"]),
         "median_log10_confidence": float(mc["median_log10"]),
+        "median_confidence_places_only": float(mcp["median"]),
         "recall_at_100_precision": float(curve.recall_at_100_precision),
         "average_precision": float(curve.average_precision),
         "precision_at_threshold": float(tp / accepted.sum()) if accepted.sum() else float("nan"),
@@ -235,5 +244,6 @@ def traverse_metrics(
         "_curve": curve,
         "_correct": correct,
         "_best": best,
+        "_detections": det,
         "_posterior": np.exp(lp[:, 1:]),
     }

@@ -145,16 +145,11 @@ def evaluate_dataset(
             enc_ms = float("nan")
         fabmap = build_fabmap(models.tree, config, models.training_observations)
         loglik, ms = localize_traverse(fabmap, mobs, qobs, progress=progress)
-        verified = None
-        best0 = np.argmax(loglik[:, 1:], axis=1)
+        candidates = None
         if lc["geometric_verification"]:
-            verified = np.array([
-                verify_pair(qfeats[i], mfeats[best0[i]], ratio=lc["ratio"], min_inliers=lc["min_inliers"],
-                            random_state=config.get("random_state", 0)).accepted
-                for i in range(len(qobs))
-            ], dtype=bool)
+            candidates = _verify_candidates(loglik, qfeats, mfeats, lc, config.get("random_state", 0))
         m = traverse_metrics(loglik, dataset.ground_truth, smoothing=config["fabmap"]["smoothing"],
-                             threshold=lc["threshold"], verified=verified)
+                             threshold=lc["threshold"], candidates=candidates)
         metrics.update({k: v for k, v in m.items() if not k.startswith("_")})
         metrics["median_ms_per_query"] = float(np.median(ms)) if ms.size else float("nan")
         metrics["median_ms_encode_per_image"] = enc_ms
@@ -165,7 +160,7 @@ def evaluate_dataset(
             {"query": i, "image": dataset.query_images[i].name, "best_reference": int(m["_best"][i]),
              "best_image": dataset.map_images[int(m["_best"][i])].name,
              "posterior": float(m["_posterior"][i, m["_best"][i]]), "correct": bool(m["_correct"][i]),
-             "verified": "" if verified is None else bool(verified[i])}
+             "detection": int(m["_detections"][i])}
             for i in range(len(qobs))
         ]
         write_csv(out / "detections.csv", detections)
@@ -178,6 +173,19 @@ def evaluate_dataset(
     write_csv(out / "metrics.csv", rows)
     (out / "metrics.md").write_text(markdown_table(rows, columns=TABLE_COLUMNS) + "\n")
     return metrics
+
+
+def _verify_candidates(loglik, qfeats, mfeats, lc, seed) -> np.ndarray:
+    """Per query, the first of its ``verify_top_k`` most likely places that passes RANSAC (-1: none)."""
+    out = np.full(loglik.shape[0], -1, dtype=np.int64)
+    for i in range(loglik.shape[0]):
+        order = np.argsort(-loglik[i, 1:], kind="stable")[: lc["verify_top_k"]]
+        for c in order:
+            if verify_pair(qfeats[i], mfeats[int(c)], ratio=lc["ratio"], min_inliers=lc["min_inliers"],
+                           random_state=seed).accepted:
+                out[i] = int(c)
+                break
+    return out
 
 
 def _plots(out: Path, curves, posterior, gt, detections, correct, title):

@@ -1,0 +1,43 @@
+"""End to end on the real datasets in ../shared/data with the shipped models and the
+default configuration (the same path as ``fabplace evaluate``).
+
+Floors are set a little under the measured figures (README, "Measured results") so a
+regression fails here."""
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fabplace.config import resolve_config
+from fabplace.datasets import load_dataset
+from fabplace.evaluation.run import evaluate_dataset
+from fabplace.training import load_models
+
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+
+
+def _dataset(name):
+    path = DATA / name
+    if not (path / "dataset.json").exists():
+        pytest.skip(f"real dataset {path} not present (../shared/data is absent)")
+    return load_dataset(path)
+
+
+@pytest.fixture(scope="module")
+def models():
+    return load_models()
+
+
+def test_lip6_outdoor_loop_closure(models, tmp_path):
+    ds = _dataset("lip6-outdoor")
+    m = evaluate_dataset(ds, models, resolve_config(), tmp_path, plots=False)
+    # measured: recall@100%P 0.745, AP 0.897 (tolerance 10); DBoW3 peer 0.64 / 0.85
+    assert m["recall_at_100_precision"] >= 0.70
+    assert m["average_precision"] >= 0.85
+    assert m["precision_at_threshold"] >= 0.99
+    assert m["n_queries"] == 1063 and m["n_positives"] == 603
+    assert m["match_tolerance_frames"] == 10 and m["strict"]["match_tolerance_frames"] == 0
+    # the strict figures can only be worse than the tolerant ones
+    assert m["strict"]["average_precision"] <= m["average_precision"]
+    for name in ("metrics.json", "metrics.md", "metrics.csv", "detections.csv"):
+        assert (tmp_path / name).stat().st_size > 0
