@@ -38,10 +38,9 @@ def timeit(fn, repeats):
 
 
 def numpy_loglik(fm, z):
-    """Plain numpy version of the FAB-MAP 1.0 likelihood (the baseline)."""
-    t = fm._tables  # (V, 2, 2, 2): z, z_parent, e
-    parent = fm.tree.parent_
-    zp = np.where(parent >= 0, z[np.maximum(parent, 0)], 0)
+    """Plain numpy evaluation of the same FAB-MAP 1.0 formula (the baseline)."""
+    t = fm._tables  # (V, 2, 2, 2): z_q, z_parent, e_q
+    zp = z[fm._kernel_parent]  # roots are their own parent; the table ignores it
     tz = t[np.arange(z.size), z, zp]  # (V, 2)
     pi = fm.location_models_
     return np.log(tz[None, :, 0] * (1 - pi) + tz[None, :, 1] * pi).sum(axis=1)

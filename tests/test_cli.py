@@ -87,3 +87,14 @@ def test_bad_model_file_is_a_clean_error(tmp_path, capsys):
     rc = main(["evaluate", str(DEMO), "--out", str(tmp_path / "o"), "--models", str(d), "-q"])
     assert rc == 2
     assert "default.encoder.npz" in capsys.readouterr().err
+
+
+def test_evaluate_with_training_first(tmp_path, capsys):
+    out = tmp_path / "trained"
+    rc = main(["evaluate", str(DEMO), "--out", str(out), "--train", str(DEMO / "images"),
+               "--train-frames", "0:12", "--extractor", "orb", "--n-words", "64",
+               "--window", "10", "--no-plots", "-q"])
+    assert rc == 0
+    m = json.loads((out / "metrics.json").read_text())
+    assert m["models"] == "trained on 12 images"
+    assert m["n_queries"] == 48
