@@ -1,4 +1,9 @@
-"""fabplace: probabilistic visual place recognition and loop closure (FAB-MAP)."""
+"""fabplace: probabilistic visual place recognition and loop closure (FAB-MAP).
+
+The public names below are imported lazily (on first attribute access) so that
+``import fabplace`` stays cheap and does not load OpenCV or numba until needed.
+"""
+import importlib
 import logging
 from importlib.metadata import PackageNotFoundError, version as _version
 
@@ -9,4 +14,46 @@ except PackageNotFoundError:  # running from a source tree without installation
 
 logging.getLogger(__name__).addHandler(logging.NullHandler())
 
-__all__ = ["__version__"]
+_EXPORTS = {
+    "read_image": "images",
+    "SiftExtractor": "features",
+    "OrbExtractor": "features",
+    "Features": "features",
+    "make_extractor": "features",
+    "Vocabulary": "vocabulary",
+    "ObservationEncoder": "encoder",
+    "Observation": "encoder",
+    "ChowLiuTree": "chow_liu",
+    "mutual_information": "chow_liu",
+    "FabMap": "fabmap",
+    "PlaceMatch": "posterior",
+    "log_posterior": "posterior",
+    "LoopClosureDetector": "loop_closure",
+    "LoopClosureResult": "loop_closure",
+    "verify_pair": "geometry",
+    "load_dataset": "datasets",
+    "Dataset": "datasets",
+    "load_models": "training",
+    "train_models": "training",
+    "save_models": "training",
+    "Models": "training",
+    "evaluate_dataset": "evaluation.run",
+    "FabplaceError": "exceptions",
+    "FormatError": "exceptions",
+    "ImageError": "exceptions",
+    "DatasetError": "exceptions",
+    "NotFittedError": "exceptions",
+}
+
+__all__ = ["__version__", *sorted(_EXPORTS)]
+
+
+def __getattr__(name):
+    if name in _EXPORTS:
+        module = importlib.import_module(f".{_EXPORTS[name]}", __name__)
+        return getattr(module, name)
+    raise AttributeError(f"module 'fabplace' has no attribute {name!r}")
+
+
+def __dir__():
+    return __all__

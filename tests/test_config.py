@@ -26,3 +26,12 @@ def test_unknown_key_refused():
         parse_override("loop_closure.window")
     with pytest.raises(TypeError):
         merge_config(DEFAULT_CONFIG, {"fabmap": 3})
+
+
+def test_package_exports_resolve():
+    import fabplace
+
+    for name in fabplace.__all__:
+        assert getattr(fabplace, name) is not None
+    with pytest.raises(AttributeError):
+        fabplace.does_not_exist
