@@ -212,6 +212,14 @@ class _OpenCVExtractor:
     def __hash__(self) -> int:
         return hash((type(self).__name__, tuple(sorted(self.get_params().items()))))
 
+    def upsample_factor(self, shape) -> int:
+        """Integer factor applied before detection: ceil(min_side / shorter side), or 1."""
+        min_side = _check_int("min_side", self.min_side, 0)
+        short = min(int(shape[0]), int(shape[1]))
+        if min_side == 0 or short >= min_side:
+            return 1
+        return int(np.ceil(min_side / short))
+
     def _create(self):  # pragma: no cover - overridden
         raise NotImplementedError
 
@@ -232,6 +240,11 @@ class _OpenCVExtractor:
         """
         grey = to_grey(image)
         detector = self._create()
+        factor = self.upsample_factor(grey.shape)
+        if factor > 1:
+            # small images give too few keypoints (corridor 160x120: ~80 SIFT); detect on
+            # an integer upsample and report keypoints in original pixels
+            grey = cv2.resize(grey, None, fx=factor, fy=factor, interpolation=cv2.INTER_CUBIC)
         keypoints, descriptors = detector.detectAndCompute(grey, None)
         if descriptors is None or len(keypoints) == 0:
             logger.debug(
@@ -239,6 +252,8 @@ class _OpenCVExtractor:
             )
             return Features.empty(self.descriptor_size, self.binary)
         kp = _keypoints_to_array(keypoints)
+        if factor > 1:
+            kp[:, :3] /= factor  # x, y, size back in original pixels
         desc = np.ascontiguousarray(descriptors, dtype=self.descriptor_dtype)
         return Features(kp, desc, self.binary)
 
@@ -258,6 +273,10 @@ class SiftExtractor(_OpenCVExtractor):
         Rejects edge-like extrema; larger gives more keypoints.
     sigma : float, default 1.6
         Gaussian blur of the base image.
+    min_side : int, default 160
+        Images whose shorter side is below this are upsampled (cubic, by the integer
+        factor ceil(min_side / shorter side)) before detection; keypoints are reported in
+        original pixels. 0 turns it off.
 
     Attributes
     ----------
@@ -284,7 +303,9 @@ class SiftExtractor(_OpenCVExtractor):
         contrast_threshold: float = 0.04,
         edge_threshold: float = 10.0,
         sigma: float = 1.6,
+        min_side: int = 160,
     ):
+        self.min_side = min_side
         self.n_features = n_features
         self.n_octave_layers = n_octave_layers
         self.contrast_threshold = contrast_threshold
@@ -325,6 +346,10 @@ class OrbExtractor(_OpenCVExtractor):
         FAST corner threshold.
     patch_size : int, default 31
         Size of the patch the descriptor is computed on.
+    min_side : int, default 160
+        Images whose shorter side is below this are upsampled (cubic, by the integer
+        factor ceil(min_side / shorter side)) before detection; keypoints are reported in
+        original pixels. 0 turns it off.
 
     Attributes
     ----------
@@ -352,7 +377,9 @@ class OrbExtractor(_OpenCVExtractor):
         edge_threshold: int = 31,
         fast_threshold: int = 20,
         patch_size: int = 31,
+        min_side: int = 160,
     ):
+        self.min_side = min_side
         self.n_features = n_features
         self.scale_factor = scale_factor
         self.n_levels = n_levels

@@ -23,8 +23,8 @@ from fabplace.training import load_models
 VARIANTS = {
     "default": [],
     "no geometric verification": ["loop_closure.geometric_verification=false"],
-    "GV top 5": ["loop_closure.verify_top_k=5"],
-    "GV top 5, motion prior": ["loop_closure.verify_top_k=5", "loop_closure.motion_model=true"],
+    "GV best only": ["loop_closure.verify_top_k=1"],
+    "GV best only, motion prior": ["loop_closure.verify_top_k=1", "loop_closure.motion_model=true"],
     "min inliers 12": ["loop_closure.min_inliers=12"],
     "min inliers 30": ["loop_closure.min_inliers=30"],
     "consistency 3": ["loop_closure.consistency=3"],

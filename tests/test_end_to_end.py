@@ -41,3 +41,13 @@ def test_lip6_outdoor_loop_closure(models, tmp_path):
     assert m["strict"]["average_precision"] <= m["average_precision"]
     for name in ("metrics.json", "metrics.md", "metrics.csv", "detections.csv"):
         assert (tmp_path / name).stat().st_size > 0
+
+
+def test_corridor_traverse_localisation(models, tmp_path):
+    ds = _dataset("corridor")
+    m = evaluate_dataset(ds, models, resolve_config(), tmp_path, plots=False)
+    # measured: top-1 0.225, AP 0.128 (openFABMAP peer 0.25 / 0.09, DBoW3 0.46 / 0.31)
+    assert m["accuracy"] >= 0.19
+    assert m["average_precision"] >= 0.10
+    assert m["n_queries"] == 111 and m["n_positives"] == 111
+    assert np.isfinite(m["median_log10_confidence"])

@@ -193,3 +193,20 @@ def test_missing_sift_is_clear_error(monkeypatch):
     monkeypatch.delattr(cv2, "SIFT_create")
     with pytest.raises(FabplaceError, match="SIFT_create"):
         SiftExtractor().extract(_texture())
+
+
+@pytest.mark.parametrize("cls", [SiftExtractor, OrbExtractor])
+def test_small_images_are_upsampled_and_keypoints_stay_in_original_pixels(cls):
+    rng = np.random.default_rng(0)
+    small = cv2.GaussianBlur(rng.integers(0, 255, (60, 80), dtype=np.uint8), (3, 3), 0)
+    ext = cls()
+    assert ext.upsample_factor(small.shape) == 3  # ceil(160 / 60)
+    assert ext.upsample_factor((192, 240)) == 1
+    up = ext.extract(small)
+    off = cls(min_side=0).extract(small)
+    assert up.n > off.n
+    assert up.keypoints[:, 0].max() < 80 and up.keypoints[:, 1].max() < 60
+    assert up.keypoints[:, :2].min() >= 0
+    # the same image already large enough is not resized: identical to min_side=0
+    big = cv2.resize(small, (240, 180), interpolation=cv2.INTER_CUBIC)
+    assert cls().extract(big) == cls(min_side=0).extract(big)
