@@ -13,6 +13,7 @@ that names the file and the problem.
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
@@ -29,6 +30,43 @@ logger = logging.getLogger(__name__)
 
 FORMAT_NAME = "fabplace"
 HEADER_KEY = "__header__"
+
+
+@contextlib.contextmanager
+def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_kwargs):
+    """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
+
+    A failure inside the ``with`` block removes the temporary file and leaves any
+    existing ``path`` untouched, so a crash never destroys a saved model or result.
+
+    Parameters
+    ----------
+    path : path-like
+        Final destination (its folder is created if needed).
+    mode : {"wb", "w"}
+        Binary or text.
+    **open_kwargs
+        Passed to :func:`os.fdopen` (e.g. ``encoding``, ``newline``).
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, mode, **open_kwargs) as fh:
+            yield fh
+            fh.flush()
+            os.fsync(fh.fileno())
+        # mkstemp creates 0600 files; give the result the usual permissions
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)
+        os.replace(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
 
 
 def _fabplace_version() -> str:
@@ -84,24 +122,8 @@ def save_npz(
             raise TypeError(f"array {name!r} has dtype object; only numeric arrays can be saved")
         payload[name] = arr
     payload[HEADER_KEY] = np.frombuffer(json.dumps(header).encode("utf-8"), dtype=np.uint8)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            np.savez_compressed(fh, **payload)
-            fh.flush()
-            os.fsync(fh.fileno())
-        # mkstemp creates 0600 files; give the model the usual permissions
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_write(path, "wb") as fh:
+        np.savez_compressed(fh, **payload)
     logger.debug("saved %s (%s v%d) to %s", kind, FORMAT_NAME, format_version, path)
     return path
 

@@ -11,12 +11,12 @@ from __future__ import annotations
 import logging
 import os
 import sys
-import tempfile
 from pathlib import Path
 from typing import Mapping
 
 import numpy as np
 
+from ..io import atomic_write
 from .metrics import PRCurve
 
 logger = logging.getLogger(__name__)
@@ -63,18 +63,8 @@ def save_figure(fig, path: str | os.PathLike) -> Path:
         The path written.
     """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fig.savefig(fh, format="png", dpi=DPI)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_write(path, "wb") as fh:
+        fig.savefig(fh, format="png", dpi=DPI)
     # only figures created through pyplot are registered there; closing frees them
     plt = sys.modules.get("matplotlib.pyplot")
     if plt is not None:

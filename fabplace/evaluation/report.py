@@ -12,11 +12,12 @@ import json
 import logging
 import math
 import os
-import tempfile
 from pathlib import Path
 from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
+
+from ..io import atomic_write
 
 logger = logging.getLogger(__name__)
 
@@ -75,20 +76,9 @@ def to_jsonable(obj: Any, _where: str = "obj") -> Any:
 
 
 def _atomic_write_text(path: Path, text: str) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w", encoding="utf-8", newline="") as fh:
-            fh.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
-    return path
+    with atomic_write(path, "w", encoding="utf-8", newline="") as fh:
+        fh.write(text)
+    return Path(path)
 
 
 def write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> Path:
