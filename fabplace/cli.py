@@ -170,6 +170,8 @@ def cmd_run(args) -> int:
     cfg = _config(args)
     models = _models(args)
     images = _list_images([args.images])
+    if not models.encoder.uses_words:
+        cfg["loop_closure"]["geometric_verification"] = False
     obs, feats = models.encoder.encode_many(images, progress=not args.quiet, desc="encoding")
     fabmap = build_fabmap(models.tree, cfg, models.training_observations)
     detector = build_detector(fabmap, cfg)

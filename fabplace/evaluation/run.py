@@ -79,6 +79,9 @@ def evaluate_dataset(
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    if config["loop_closure"]["geometric_verification"] and not models.encoder.uses_words:
+        logger.warning("observations without local features: geometric verification turned off")
+        config = {**config, "loop_closure": {**config["loop_closure"], "geometric_verification": False}}
     lc = config["loop_closure"]
     tol_cfg = config["evaluation"]["match_tolerance_frames"]
     tolerance = int(dataset.match_tolerance_frames if tol_cfg is None else tol_cfg)
