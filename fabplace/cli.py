@@ -70,14 +70,28 @@ def _config(args) -> dict:
 
 
 def _models(args):
-    from .training import load_models, train_models
+    from .training import extend_models, load_models, train_models
 
+    observations = getattr(args, "observations", None) or "bow"
+    binarization = getattr(args, "binarization", None) or "quantile_onehot"
     if getattr(args, "train", None):
         images = _training_images(args.train, getattr(args, "train_frames", None))
-        logger.info("training models on %d images", len(images))
-        return train_models(images, extractor=args.extractor, n_words=args.n_words,
+        logger.info("training models (%s) on %d images", observations, len(images))
+        return train_models(images, observations=observations, binarization=binarization,
+                            extractor=args.extractor, n_words=args.n_words,
                             random_state=args.seed, progress=not args.quiet)
-    return load_models(getattr(args, "models", None) or None, getattr(args, "models_name", "default"))
+    models = load_models(getattr(args, "models", None) or None, getattr(args, "models_name", "default"))
+    if getattr(args, "train_groups", None):
+        images = _training_images(args.train_groups, getattr(args, "train_frames", None))
+        return extend_models(models, images, observations=observations, binarization=binarization,
+                             progress=not args.quiet)
+    if observations != "bow" and not models.encoder.groups:
+        raise SystemExit(
+            f"fabplace: --observations {observations} needs training images for its binarizers and "
+            "Chow-Liu tree: add --train-groups DIR (keeps the vocabulary) or --train DIR, "
+            "e.g. --train-groups ../shared/data/lip6-outdoor --train-frames 0:460"
+        )
+    return models
 
 
 # ---------------------------------------------------------------------------- commands
@@ -188,15 +202,22 @@ def cmd_run(args) -> int:
     detector.window = 0
     detector._flush_window()
     fabmap.save(out / "map.npz")
+    # the encoder and tree beside the map: `fabplace query` encodes new images the same way
+    from .training import save_models
+
+    save_models(models, out / "models", params={"source": models.source})
     n_acc = sum(r.accepted for r in results)
     print(f"{len(results)} frames, {n_acc} loop closures accepted (p >= {cfg['loop_closure']['threshold']})")
-    print(f"wrote {out / 'detections.csv'} and {out / 'map.npz'}")
+    print(f"wrote {out / 'detections.csv'}, {out / 'map.npz'} and {out / 'models'}/")
     return 0
 
 
 def cmd_query(args) -> int:
     from .fabmap import FabMap
 
+    beside = Path(args.map).parent / "models"
+    if not args.models and (beside / "default.encoder.npz").exists():
+        args.models = str(beside)  # the models `fabplace run` saved with the map
     models = _models(args)
     fabmap = FabMap.load(args.map)
     obs = models.encoder.encode(args.image)
@@ -268,6 +289,14 @@ def _add_models(p, *, train=True):
         p.add_argument("--extractor", choices=["sift", "orb"], default="sift", help="features for --train")
         p.add_argument("--n-words", type=int, default=1500, help="vocabulary size for --train")
         p.add_argument("--seed", type=int, default=0, help="random seed for --train")
+        p.add_argument("--observations", default="bow", metavar="PRESET",
+                       help="what an observation is made of: bow, colour, edge, gist, hog, fs or a "
+                            "'+' combination such as bow+colour+edge (default: bow)")
+        p.add_argument("--binarization", choices=["quantile_onehot", "median", "nonzero"],
+                       default="quantile_onehot", help="global descriptor -> bits (default: quantile_onehot)")
+        p.add_argument("--train-groups", nargs="+", metavar="DIR",
+                       help="keep the vocabulary of --models, fit the global-descriptor binarizers "
+                            "and the Chow-Liu tree on these images")
 
 
 def _add_config(p):
@@ -313,7 +342,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("run", help="online loop closure over an image folder; detections CSV + map",
                        description="Process images in sorted-name order as one online sequence.")
     p.add_argument("images", help="image folder (or dataset folder)")
-    p.add_argument("--out", required=True, help="output folder (detections.csv, map.npz)")
+    p.add_argument("--out", required=True, help="output folder (detections.csv, map.npz, models/)")
     _add_models(p)
     _add_config(p)
     _add_common(p)

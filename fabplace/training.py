@@ -45,6 +45,9 @@ class Models:
 def train_models(
     images: Sequence,
     *,
+    observations: str = "bow",
+    binarization: str = "quantile_onehot",
+    n_bins: int = 4,
     extractor: str = "sift",
     extractor_params: dict | None = None,
     n_words: int = 1500,
@@ -59,6 +62,12 @@ def train_models(
     ----------
     images : sequence of paths or arrays
         Training images; keep them disjoint from the map you will evaluate on.
+    observations : str
+        Observation preset, e.g. ``"bow"`` or ``"bow+colour"`` (:mod:`fabplace.presets`).
+    binarization : {"quantile_onehot", "median", "nonzero"}
+        How global descriptors become bits.
+    n_bins : int
+        Bins per dimension for ``quantile_onehot``.
     extractor : {"sift", "orb"}
     extractor_params : dict, optional
     n_words : int
@@ -74,23 +83,75 @@ def train_models(
     -------
     Models
     """
+    from .presets import make_groups, parse_observations
+
     if len(images) < 2:
         raise ValueError(f"need at least 2 training images, got {len(images)}")
-    ext = make_extractor(extractor, **(extractor_params or {}))
-    feats = []
-    for img in progress_bar(images, enabled=progress, desc="features"):
-        feats.append(ext.extract(read_image(img) if not isinstance(img, np.ndarray) else img))
-    descriptors = [f.descriptors for f in feats if f.n]
-    n_desc = sum(len(d) for d in descriptors)
-    logger.info("training vocabulary: %d words from %d descriptors of %d images", n_words, n_desc, len(images))
-    vocab = Vocabulary(n_words, max_descriptors=max_descriptors, random_state=random_state).fit(descriptors)
-    encoder = ObservationEncoder(ext, vocab)
-    X = np.zeros((len(feats), encoder.n_bits), dtype=np.uint8)
-    for i, f in enumerate(feats):
-        X[i] = encoder.encode_features(f).bits
+    use_words, names = parse_observations(observations)
+    images = [read_image(img) if not isinstance(img, np.ndarray) else img for img in images]
+    ext = vocab = None
+    feats = [None] * len(images)
+    if use_words:
+        ext = make_extractor(extractor, **(extractor_params or {}))
+        feats = [ext.extract(img) for img in progress_bar(images, enabled=progress, desc="features")]
+        descriptors = [f.descriptors for f in feats if f.n]
+        n_desc = sum(len(d) for d in descriptors)
+        logger.info("training vocabulary: %d words from %d descriptors of %d images", n_words, n_desc, len(images))
+        vocab = Vocabulary(n_words, max_descriptors=max_descriptors, random_state=random_state).fit(descriptors)
+    encoder = ObservationEncoder(ext, vocab, make_groups(names, binarization=binarization, n_bins=n_bins))
+    encoder.fit_groups(images, progress=progress)
+    return _fit_tree(encoder, images, feats, smoothing_eps, f"trained on {len(images)} images ({observations})")
+
+
+def extend_models(
+    models: "Models",
+    images: Sequence,
+    *,
+    observations: str,
+    binarization: str = "quantile_onehot",
+    n_bins: int = 4,
+    smoothing_eps: float = 0.01,
+    progress: bool = False,
+) -> "Models":
+    """Keep a trained vocabulary, add global-descriptor groups, learn a new tree.
+
+    Parameters
+    ----------
+    models : Models
+        Source of the extractor and vocabulary (e.g. the shipped models).
+    images : sequence of paths or arrays
+        Training images for the binarizers and the tree (disjoint from the map).
+    observations : str
+        Observation preset; ``bow`` in it reuses the vocabulary.
+
+    Returns
+    -------
+    Models
+    """
+    from .presets import make_groups, parse_observations
+
+    if len(images) < 2:
+        raise ValueError(f"need at least 2 training images, got {len(images)}")
+    use_words, names = parse_observations(observations)
+    images = [read_image(img) if not isinstance(img, np.ndarray) else img for img in images]
+    ext = models.encoder.extractor if use_words else None
+    vocab = models.encoder.vocabulary if use_words else None
+    if use_words and ext is None:
+        raise ValueError(f"{models.source} has no visual words to reuse for {observations!r}")
+    encoder = ObservationEncoder(ext, vocab, make_groups(names, binarization=binarization, n_bins=n_bins))
+    encoder.fit_groups(images, progress=progress)
+    feats = [ext.extract(img) for img in images] if use_words else [None] * len(images)
+    return _fit_tree(encoder, images, feats, smoothing_eps,
+                     f"{models.source} words + {observations} groups/tree trained on {len(images)} images")
+
+
+def _fit_tree(encoder, images, feats, smoothing_eps, source) -> "Models":
+    X = np.zeros((len(images), encoder.n_bits), dtype=np.uint8)
+    for i, (img, f) in enumerate(zip(images, feats)):
+        X[i] = encoder.encode_features(f, img if encoder.groups else None).bits
     logger.info("training Chow-Liu tree over %d bits from %d images", X.shape[1], X.shape[0])
     tree = ChowLiuTree(smoothing_eps=smoothing_eps).fit(X)
-    return Models(encoder=encoder, tree=tree, training_observations=X, source=f"trained on {len(images)} images")
+    return Models(encoder=encoder, tree=tree, training_observations=X, source=source)
 
 
 def shipped_model_dir() -> Path:

@@ -1,0 +1,306 @@
+"""Colour histogram over RGB and HSL (paper B; ALGORITHMS.md section 5).
+
+For every channel ``c`` in ``R, G, B, H, S, L`` the pixel values are put into ``b``
+uniform bins over the channel's range and counted, ``h_c[j] = count_j / #pixels``; the
+channel histograms are concatenated (default ``b = 4``, 24 values). HSL comes from
+OpenCV's ``COLOR_RGB2HLS`` on float32 RGB in ``[0, 1]``, which gives ``H`` in degrees
+``[0, 360)`` and ``L, S`` in ``[0, 1]``. Hue is circular and undefined for grey pixels
+(OpenCV sets ``H = 0`` there, which would pile them all into bin 0), so by default
+pixels with ``S < saturation_threshold`` are left out of the hue histogram.
+
+A histogram ignores where a pixel is, so the descriptor is exactly invariant to any
+permutation of the pixels, in particular to a circular column shift (a robot rotation
+on a panorama).
+
+The module also holds the small private helpers (parameter checks, ``get_params``)
+shared by :mod:`~fabplace.descriptors.gist` and
+:mod:`~fabplace.descriptors.edge_histogram`.
+"""
+from __future__ import annotations
+
+import inspect
+import logging
+import numbers
+from typing import Any
+
+import cv2
+import numpy as np
+
+from ..exceptions import ImageError
+from ..images import as_image
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["ColourHistogram", "colour_histogram"]
+
+
+# ------------------------------------------------------------------ shared private helpers
+def _check_int(name: str, value, low: int) -> int:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Integral):
+        raise TypeError(f"{name} must be an integer; got {value!r}")
+    if value < low:
+        raise ValueError(f"{name} must be >= {low}; got {value}")
+    return int(value)
+
+
+def _check_float(name: str, value, low: float | None = None, *, strict: bool = False) -> float:
+    if isinstance(value, (bool, np.bool_)) or not isinstance(value, numbers.Real):
+        raise TypeError(f"{name} must be a number; got {value!r}")
+    value = float(value)
+    if not np.isfinite(value):
+        raise ValueError(f"{name} must be finite; got {value}")
+    if low is not None and (value < low or (strict and value == low)):
+        raise ValueError(f"{name} must be {'>' if strict else '>='} {low}; got {value}")
+    return value
+
+
+def _check_bool(name: str, value) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise TypeError(f"{name} must be True or False; got {value!r}")
+    return bool(value)
+
+
+def _check_choice(name: str, value, choices: tuple[str, ...]) -> str:
+    if not isinstance(value, str) or value not in choices:
+        raise ValueError(f"{name} must be one of {choices}; got {value!r}")
+    return value
+
+
+def _image_hw(image_shape) -> tuple[int, int]:
+    """(H, W) of an image shape ``(H, W)`` or ``(H, W, C)``, validated."""
+    try:
+        shape = tuple(int(s) for s in image_shape)
+    except TypeError as exc:
+        raise TypeError(f"image_shape must be a tuple like (H, W); got {image_shape!r}") from exc
+    if len(shape) not in (2, 3) or (len(shape) == 3 and shape[2] not in (1, 3, 4)):
+        raise ValueError(f"image_shape must be (H, W) or (H, W, C); got {image_shape!r}")
+    if shape[0] < 1 or shape[1] < 1:
+        raise ValueError(f"image_shape has a zero size: {image_shape!r}")
+    return shape[0], shape[1]
+
+
+def _jsonable(v):
+    if isinstance(v, (bool, np.bool_)):
+        return bool(v)
+    if isinstance(v, numbers.Integral):
+        return int(v)
+    if isinstance(v, numbers.Real):
+        return float(v)
+    if isinstance(v, (tuple, list)):
+        return [_jsonable(x) for x in v]
+    return v
+
+
+class _DescriptorBase:
+    """get_params / set_params / repr / equality shared by the descriptors."""
+
+    name: str = ""
+
+    @classmethod
+    def _param_names(cls) -> list[str]:
+        sig = inspect.signature(cls.__init__)
+        return [p for p in sig.parameters if p != "self"]
+
+    def get_params(self, deep: bool = True) -> dict[str, Any]:
+        """Constructor parameters as a JSON-serialisable dict.
+
+        Returns
+        -------
+        dict
+            ``{name: value}``; ``type(self)(**params)`` rebuilds the descriptor
+            (tuples come back as lists, which the constructor accepts too).
+        """
+        return {p: _jsonable(getattr(self, p)) for p in self._param_names()}
+
+    def set_params(self, **params):
+        """Set constructor parameters (scikit-learn style); returns ``self``."""
+        valid = set(self._param_names())
+        for k, v in params.items():
+            if k not in valid:
+                raise ValueError(
+                    f"invalid parameter {k!r} for {type(self).__name__}; valid: {sorted(valid)}"
+                )
+            setattr(self, k, v)
+        return self
+
+    def __repr__(self) -> str:
+        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
+        return f"{type(self).__name__}({args})"
+
+    def __eq__(self, other) -> bool:
+        return type(self) is type(other) and self.get_params() == other.get_params()
+
+    def __hash__(self) -> int:
+        return hash((type(self).__name__, repr(sorted(self.get_params().items()))))
+
+
+# ------------------------------------------------------------------ colour histogram
+_CHANNELS = "rgbhsl"
+# hue is circular over [0, 360) degrees; every other channel is linear over its range
+_RANGES = {"r": 256.0, "g": 256.0, "b": 256.0, "h": 360.0, "s": 1.0, "l": 1.0}
+
+
+def _check_channels(channels) -> str:
+    if not isinstance(channels, str) or not channels:
+        raise TypeError(
+            f"channels must be a non-empty string of letters from {_CHANNELS!r}; "
+            f"got {channels!r}"
+        )
+    ch = channels.lower()
+    bad = sorted(set(ch) - set(_CHANNELS))
+    if bad:
+        raise ValueError(
+            f"channels {channels!r} contains {bad}; use letters from {_CHANNELS!r}"
+        )
+    if len(set(ch)) != len(ch):
+        raise ValueError(f"channels {channels!r} repeats a channel")
+    return ch
+
+
+def _bin_index(values: np.ndarray, n_bins: int, span: float, *, circular: bool) -> np.ndarray:
+    idx = np.floor(values.astype(np.float64) * (n_bins / span)).astype(np.int64)
+    if circular:
+        return np.mod(idx, n_bins)
+    # the top of the range (S = 1, L = 1) belongs to the last bin
+    return np.clip(idx, 0, n_bins - 1)
+
+
+class ColourHistogram(_DescriptorBase):
+    """Per-channel colour histogram over R, G, B, H, S, L (paper B).
+
+    Parameters
+    ----------
+    bins : int, default 4
+        Uniform bins ``b`` per channel. R, G, B bins cover ``0..255`` (value ``v`` goes
+        to bin ``floor(v b / 256)``), H covers ``[0, 360)`` degrees circularly (bin 0
+        starts at 0 degrees, red), S and L cover ``[0, 1]`` (1 goes to the top bin).
+    channels : str, default "rgbhsl"
+        Which channels, in output order (any non-repeating subset of ``"rgbhsl"``).
+    exclude_grey_hue : bool, default True
+        Leave pixels with ``S < saturation_threshold`` out of the hue histogram, whose
+        hue is meaningless, and normalise the hue histogram by the pixels kept.
+    saturation_threshold : float, default 0.1
+        HLS saturation (in ``[0, 1]``) below which a pixel counts as grey.
+
+    Attributes
+    ----------
+    name : str
+        ``"colour"``.
+
+    Notes
+    -----
+    Every channel's histogram sums to 1, except the hue histogram of an image whose
+    pixels are all grey (with ``exclude_grey_hue=True``): it is all zeros, which says
+    "no hue" rather than inventing one. HSL saturation is HLS saturation, so a very
+    dark or very light pixel that is faintly tinted can still be saturated.
+    """
+
+    name = "colour"
+
+    def __init__(
+        self,
+        *,
+        bins: int = 4,
+        channels: str = "rgbhsl",
+        exclude_grey_hue: bool = True,
+        saturation_threshold: float = 0.1,
+    ):
+        self.bins = bins
+        self.channels = channels
+        self.exclude_grey_hue = exclude_grey_hue
+        self.saturation_threshold = saturation_threshold
+
+    def _validated(self) -> tuple[int, str, bool, float]:
+        return (
+            _check_int("bins", self.bins, 1),
+            _check_channels(self.channels),
+            _check_bool("exclude_grey_hue", self.exclude_grey_hue),
+            _check_float("saturation_threshold", self.saturation_threshold, 0.0),
+        )
+
+    def compute(self, image) -> np.ndarray:
+        """Colour histogram of one RGB image.
+
+        Parameters
+        ----------
+        image : array-like, shape (H, W, 3)
+            RGB image (anything :func:`fabplace.images.as_image` accepts that is colour).
+
+        Returns
+        -------
+        ndarray of float64, shape (len(channels) * bins,)
+            The channel histograms in ``channels`` order, each of ``bins`` values.
+
+        Raises
+        ------
+        ImageError
+            A grey image, or an invalid one (see :func:`fabplace.images.as_image`).
+        """
+        bins, channels, exclude_grey, s_thr = self._validated()
+        shape = np.shape(image)
+        img = as_image(image)
+        if img.ndim != 3:
+            raise ImageError(
+                f"colour histogram needs an RGB image (H, W, 3), got {tuple(shape)}"
+            )
+        n_pix = img.shape[0] * img.shape[1]
+        planes: dict[str, np.ndarray] = {"r": img[..., 0], "g": img[..., 1], "b": img[..., 2]}
+        if set(channels) & set("hsl"):
+            hls = cv2.cvtColor(img.astype(np.float32) * np.float32(1.0 / 255.0), cv2.COLOR_RGB2HLS)
+            planes.update(h=hls[..., 0], l=hls[..., 1], s=hls[..., 2])
+
+        out = np.zeros((len(channels), bins), dtype=np.float64)
+        for i, c in enumerate(channels):
+            values = planes[c].ravel()
+            if c == "h" and exclude_grey:
+                values = values[planes["s"].ravel() >= s_thr]
+                if values.size == 0:
+                    continue  # all grey: no hue at all, histogram left at zeros
+            idx = _bin_index(values, bins, _RANGES[c], circular=(c == "h"))
+            denom = values.size if c == "h" else n_pix
+            out[i] = np.bincount(idx, minlength=bins) / denom
+        return out.ravel()
+
+    def output_length(self, image_shape) -> int:
+        """Descriptor length ``len(channels) * bins`` (any image size).
+
+        Raises
+        ------
+        ValueError
+            ``image_shape`` is not that of an RGB image ``(H, W, 3)``.
+        """
+        bins, channels, _, _ = self._validated()
+        _image_hw(image_shape)
+        if len(tuple(image_shape)) != 3 or int(tuple(image_shape)[2]) not in (3, 4):
+            raise ValueError(
+                f"colour histogram needs an RGB image (H, W, 3), got {tuple(image_shape)}"
+            )
+        return len(channels) * bins
+
+
+def colour_histogram(
+    image,
+    *,
+    bins: int = 4,
+    channels: str = "rgbhsl",
+    exclude_grey_hue: bool = True,
+    saturation_threshold: float = 0.1,
+) -> np.ndarray:
+    """Functional twin of :class:`ColourHistogram`.
+
+    Parameters
+    ----------
+    image : array-like, shape (H, W, 3)
+    bins, channels, exclude_grey_hue, saturation_threshold
+        See :class:`ColourHistogram`.
+
+    Returns
+    -------
+    ndarray of float64, shape (len(channels) * bins,)
+    """
+    return ColourHistogram(
+        bins=bins,
+        channels=channels,
+        exclude_grey_hue=exclude_grey_hue,
+        saturation_threshold=saturation_threshold,
+    ).compute(image)

@@ -1,0 +1,75 @@
+"""Named observation presets: which groups of bits an observation is made of.
+
+A preset is a ``+``-joined list of parts: ``bow`` (visual words from local features) and
+any global descriptor of :mod:`fabplace.descriptors` (``colour``, ``edge``, ``gist``,
+``hog``, ``fs``, ...). ``bow+colour+edge`` is paper B's full combined descriptor.
+"""
+from __future__ import annotations
+
+#: Presets offered by name on the command line (any valid combination also works).
+OBSERVATION_PRESETS: dict[str, str] = {
+    "bow": "visual words only (FAB-MAP's classic observation)",
+    "colour": "RGB+HSL colour histogram only",
+    "edge": "MPEG-7 edge histogram (local 4x4) only",
+    "gist": "gist only",
+    "hog": "HOG only",
+    "fs": "Fourier signature only",
+    "bow+colour": "words + colour histogram (paper B)",
+    "bow+edge": "words + edge histogram (paper B)",
+    "bow+colour+edge": "words + colour + edge histograms (paper B's full descriptor)",
+    "bow+gist": "words + gist",
+    "bow+hog": "words + HOG",
+    "bow+fs": "words + Fourier signature",
+}
+
+#: Binarisation modes of :class:`fabplace.binarize.DescriptorBinarizer`.
+BINARIZATION_MODES = ("quantile_onehot", "median", "nonzero")
+
+
+def parse_observations(spec: str) -> tuple[bool, list[str]]:
+    """Split a preset into (uses visual words, descriptor names in order).
+
+    Parameters
+    ----------
+    spec : str
+        e.g. ``"bow+colour+edge"``.
+
+    Raises
+    ------
+    ValueError
+        Unknown part, repeated part, or empty preset.
+    """
+    parts = [p.strip() for p in str(spec).split("+") if p.strip()]
+    if not parts:
+        raise ValueError("empty observation preset; e.g. 'bow' or 'bow+colour'")
+    if len(set(parts)) != len(parts):
+        raise ValueError(f"observation preset {spec!r} repeats a part")
+    if parts == ["bow"]:
+        return True, []
+    from .descriptors import DESCRIPTORS
+
+    unknown = [p for p in parts if p != "bow" and p not in DESCRIPTORS]
+    if unknown:
+        raise ValueError(
+            f"unknown observation part(s) {unknown} in {spec!r}; known: bow, {', '.join(sorted(DESCRIPTORS))}"
+        )
+    return "bow" in parts, [p for p in parts if p != "bow"]
+
+
+def make_groups(names, *, binarization: str = "quantile_onehot", n_bins: int = 4, descriptor_params=None):
+    """Unfitted :class:`~fabplace.encoder.DescriptorGroup` objects for descriptor names."""
+    names = list(names)
+    if not names:
+        return []
+    from .binarize import DescriptorBinarizer
+    from .descriptors import make_descriptor
+    from .encoder import DescriptorGroup
+
+    if binarization not in BINARIZATION_MODES:
+        raise ValueError(f"binarization must be one of {BINARIZATION_MODES}, got {binarization!r}")
+    descriptor_params = descriptor_params or {}
+    return [
+        DescriptorGroup(make_descriptor(n, **descriptor_params.get(n, {})),
+                        DescriptorBinarizer(mode=binarization, n_bins=n_bins), n)
+        for n in names
+    ]
