@@ -96,5 +96,5 @@ def test_evaluate_with_training_first(tmp_path, capsys):
                "--window", "10", "--no-plots", "-q"])
     assert rc == 0
     m = json.loads((out / "metrics.json").read_text())
-    assert m["models"] == "trained on 12 images"
+    assert m["models"] == "trained on 12 images (bow)"
     assert m["n_queries"] == 48
