@@ -76,7 +76,7 @@ def _as_grey_float(image, what: str = "image") -> np.ndarray:
                 f"got minimum {float(arr.min()):g}"
             )
         return np.ascontiguousarray(arr, dtype=np.float64)
-    if arr.ndim == 2 and arr.dtype.kind in "iu" and arr.dtype != np.uint8 and arr.dtype != np.uint16:
+    if arr.ndim == 2 and arr.dtype.kind in "iu" and arr.dtype not in (np.uint8, np.uint16):
         # plain integer intensities (e.g. int64 0..255 from arithmetic): accept if in range
         if arr.size and (int(arr.min()) < 0 or int(arr.max()) > 255):
             raise ImageError(
@@ -176,6 +176,7 @@ def homomorphic_transfer(
     kind: str = "gaussian",
     order: int = 2,
     image_shape=None,
+    rfft: bool = False,
 ) -> np.ndarray:
     """The transfer function ``H(u, v)`` on an unshifted FFT grid.
 
@@ -188,10 +189,12 @@ def homomorphic_transfer(
     image_shape : (H, W), optional
         Size of the image before padding; frequencies are expressed in cycles per
         *this* image so that padding does not change the filter. Default ``shape``.
+    rfft : bool, default False
+        Return only the non-negative column frequencies, laid out like ``rfft2``.
 
     Returns
     -------
-    ndarray of float64, shape (P, Q)
+    ndarray of float64, shape (P, Q) or (P, Q // 2 + 1) with ``rfft=True``
         ``H`` laid out like ``numpy.fft.fft2``'s output (DC at ``[0, 0]``). It equals
         ``ifftshift`` of the centred filter, i.e. ``D`` is the distance from the centre
         of the ``fftshift``-ed spectrum.
@@ -201,7 +204,7 @@ def homomorphic_transfer(
     # cycles per (unpadded) image along each axis: index k of a length-P FFT is k/P cycles
     # per pixel, i.e. k*H/P cycles per image height
     fu = np.fft.fftfreq(p) * h
-    fv = np.fft.fftfreq(q) * w
+    fv = (np.fft.rfftfreq(q) if rfft else np.fft.fftfreq(q)) * w
     d2 = fu[:, None] ** 2 + fv[None, :] ** 2
     if kind == "gaussian":
         shape_fn = 1.0 - np.exp(-c * d2 / (d0 * d0))
@@ -293,8 +296,8 @@ def homomorphic_filter(
         top = 0
     transfer = homomorphic_transfer(
         z.shape, gamma_low=gamma_low, gamma_high=gamma_high, c=c, d0=d0, kind=kind,
-        order=order, image_shape=(h, w),
-    )[:, : w // 2 + 1]
+        order=order, image_shape=(h, w), rfft=True,
+    )
     # H depends on D^2 only, so H(-u, -v) = H(u, v) and the full complex IFFT's real part
     # equals the real-input transform pair below (about twice as fast)
     zf = scipy.fft.irfft2(scipy.fft.rfft2(z) * transfer, s=z.shape)[top : top + h]

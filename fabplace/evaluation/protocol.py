@@ -119,7 +119,10 @@ def sequence_metrics(
     -------
     dict
         ``recall_at_100_precision``, ``average_precision``, ``precision_at_threshold``,
-        ``recall_at_threshold``, ``n_positives``, ``n_queries``, ``n_accepted`` and the curve.
+        ``recall_at_threshold``, ``n_positives``, ``n_queries``, ``n_accepted``, the curve,
+        and FAB-MAP's own ``accuracy`` (is the most probable eligible place, before any
+        gate, a true match? over the frames that have one) and ``median_confidence``
+        (best true over best wrong hypothesis, new place included, unsmoothed).
     """
     gt = np.asarray(ground_truth, dtype=bool)
     best = np.array([r.best_frame for r in results], dtype=np.int64)
@@ -132,7 +135,22 @@ def sequence_metrics(
     curve = precision_recall(np.where(valid, scores, -np.inf), correct, n_pos)
     tp = int((accepted & correct).sum())
     n_acc = int(accepted.sum())
+    # FAB-MAP alone (before any gate): top-1 accuracy and paper B's confidence
+    n = len(results)
+    lp = np.full((n, 1 + gt.shape[1]), -np.inf)
+    for r in results:
+        if r.log_posterior is not None:
+            lp[r.frame, : r.log_posterior.size] = r.log_posterior
+    top = np.where(lp[:, 1:].max(axis=1) > -np.inf, np.argmax(lp[:, 1:], axis=1), -1)
+    has = gt.any(axis=1)
+    top_ok = detection_correct(top, gt_tol)
+    conf = confidence(lp, gt_tol & has[:, None], new_place_column=True)
+    conf = np.where(has, conf, np.nan)
+    mc = median_confidence(conf)
     return {
+        "accuracy": float(top_ok[has].mean()) if has.any() else float("nan"),
+        "median_confidence": float(mc["median"]),
+        "median_log10_confidence": float(mc["median_log10"]),
         "recall_at_100_precision": float(curve.recall_at_100_precision),
         "average_precision": float(curve.average_precision),
         "precision_at_threshold": float(tp / n_acc) if n_acc else float("nan"),

@@ -110,7 +110,6 @@ def evaluate_dataset(
         for name, m in (("tolerant", main), ("strict", strict)):
             rows.append({"dataset": dataset.name, "tolerance": m["match_tolerance_frames"],
                          **{k: v for k, v in m.items() if not k.startswith("_")},
-                         "accuracy": None, "median_confidence": None,
                          "median_ms_per_query": float(np.median(ms)) if ms.size else float("nan")})
         metrics.update({k: v for k, v in main.items() if not k.startswith("_")})
         metrics["strict"] = {k: v for k, v in strict.items() if not k.startswith("_")}
