@@ -199,13 +199,18 @@ def _paya_kernels(wavelength: float, theta: float) -> tuple[np.ndarray, np.ndarr
     return even / norm, odd / norm
 
 
-def _filter_padded(img: np.ndarray, kernel: np.ndarray, circular: bool) -> np.ndarray:
-    """Correlate with explicit padding (rows mirrored, columns wrapped if circular)."""
-    kh, kw = kernel.shape[0] // 2, kernel.shape[1] // 2
-    x = np.pad(img, ((kh, kh), (0, 0)), mode="symmetric")
-    x = np.pad(x, ((0, 0), (kw, kw)), mode="wrap" if circular else "symmetric")
-    out = cv2.filter2D(x, cv2.CV_64F, kernel, borderType=cv2.BORDER_CONSTANT)
-    return out[kh : kh + img.shape[0], kw : kw + img.shape[1]]
+def _kernel_spectrum(kernel: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
+    """FFT of a centred kernel laid out circularly on a ``P x Q`` grid.
+
+    Taps that fall beyond the grid wrap around and add up, which is exactly circular
+    (wrap-around) convolution along an axis that is not padded.
+    """
+    a, b = kernel.shape[0] // 2, kernel.shape[1] // 2
+    rows = np.arange(-a, a + 1) % shape[0]
+    cols = np.arange(-b, b + 1) % shape[1]
+    grid = np.zeros(shape, dtype=kernel.dtype)
+    np.add.at(grid, (rows[:, None], cols[None, :]), kernel)
+    return sfft.fft2(grid)
 
 
 def _binomial_blur(img: np.ndarray, circular: bool) -> np.ndarray:
@@ -438,27 +443,52 @@ class Gist(_DescriptorBase):
         resp = np.empty((bank.shape[0], n_rows, w))
         step = 8  # filters per inverse FFT batch: bounds the temporary complex array
         for i in range(0, bank.shape[0], step):
-            r = sfft.ifft2(spectrum[None] * bank[i : i + step], axes=(-2, -1))
-            resp[i : i + step] = np.abs(r[:, br : br + n_rows, bc : bc + w])
+            # inverse FFT along the rows first, then only over the rows that are kept
+            r = sfft.ifft(spectrum[None] * bank[i : i + step], axis=-2)[:, br : br + n_rows]
+            resp[i : i + step] = np.abs(sfft.ifft(r, axis=-1)[..., bc : bc + w])
         return _pool(resp, p.layout, p.n_blocks, p.n_bands)
+
+    def _paya_bank(self, shape, level: int, p: _Params) -> np.ndarray:
+        """Spectra of the complex (even + i odd) Gabor kernels of one level, cached."""
+        cache = self.__dict__.setdefault("_filter_cache", {})
+        key = ("paya", shape, level, p.paya_orientations, p.paya_wavelength)
+        bank = cache.get(key)
+        if bank is None:
+            m3 = p.paya_orientations
+            bank = np.empty((m3,) + shape, dtype=np.complex128)
+            for j in range(m3):
+                # cv2's theta is the wave-vector angle with rows pointing down
+                even, odd = _paya_kernels(p.paya_wavelength, -math.pi * j / m3)
+                kernel = even + 1j * odd
+                if level == 1:
+                    kernel = _dilate_columns(kernel)
+                bank[j] = _kernel_spectrum(kernel, shape)
+            while len(cache) >= _CACHE_SIZE:
+                cache.pop(next(iter(cache)))
+            cache[key] = bank
+        return bank
 
     def _paya(self, grey: np.ndarray, p: _Params) -> np.ndarray:
         circular = p.layout == "bands"
         level0 = grey / 255.0
         # 2x level: pyrDown blur, rows decimated, columns kept (see the module notes)
         level1 = _binomial_blur(level0, circular)[::2]
-        m3 = p.paya_orientations
+        even, _ = _paya_kernels(p.paya_wavelength, 0.0)
+        half_h, half_w = even.shape[0] // 2, even.shape[1] // 2
         out = []
         for level, img in enumerate((level0, level1)):
-            resp = np.empty((m3,) + img.shape)
-            for j in range(m3):
-                # cv2's theta is the wave-vector angle with rows pointing down
-                even, odd = _paya_kernels(p.paya_wavelength, -math.pi * j / m3)
-                if level == 1:
-                    even, odd = _dilate_columns(even), _dilate_columns(odd)
-                resp[j] = np.hypot(
-                    _filter_padded(img, even, circular), _filter_padded(img, odd, circular)
-                )
+            # |even * I + i odd * I| by one complex FFT product per orientation; rows
+            # are mirrored by the kernel half-height, so only the padding wraps; columns
+            # wrap (bands: exactly circular) or are mirrored (grid).
+            pc = 0 if circular else half_w * (1 + level)
+            padded = np.pad(img, ((half_h, half_h), (pc, pc)), mode="symmetric")
+            bank = self._paya_bank(padded.shape, level, p)
+            spectrum = sfft.fft2(padded)
+            n_r, n_c = img.shape
+            resp = np.empty((bank.shape[0], n_r, n_c))
+            for i in range(0, bank.shape[0], 8):
+                r = sfft.ifft(spectrum[None] * bank[i : i + 8], axis=-2)[:, half_h : half_h + n_r]
+                resp[i : i + 8] = np.abs(sfft.ifft(r, axis=-1)[..., pc : pc + n_c])
             out.append(_pool(resp, p.layout, p.n_blocks, p.n_bands))
         return np.concatenate(out, axis=0)
 
