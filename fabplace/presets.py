@@ -22,6 +22,15 @@ OBSERVATION_PRESETS: dict[str, str] = {
     "bow+fs": "words + Fourier signature",
 }
 
+#: Descriptor settings used by the presets where the descriptor's own default would make a
+#: group much larger than the vocabulary (FAB-MAP has no per-bit weights, so a group's
+#: influence grows with its bit count): gist on a 2x2 grid (128 values instead of 512),
+#: Fourier signature over 16 row bands x 8 coefficients (128 instead of rows x 16).
+PRESET_DESCRIPTOR_PARAMS: dict[str, dict] = {
+    "gist": {"n_blocks": 2},
+    "fs": {"k1": 8, "n_rows": 16},
+}
+
 #: Binarisation modes of :class:`fabplace.binarize.DescriptorBinarizer`.
 BINARIZATION_MODES = ("quantile_onehot", "median", "nonzero")
 
@@ -67,7 +76,7 @@ def make_groups(names, *, binarization: str = "quantile_onehot", n_bins: int = 4
 
     if binarization not in BINARIZATION_MODES:
         raise ValueError(f"binarization must be one of {BINARIZATION_MODES}, got {binarization!r}")
-    descriptor_params = descriptor_params or {}
+    descriptor_params = {**PRESET_DESCRIPTOR_PARAMS, **(descriptor_params or {})}
     return [
         DescriptorGroup(make_descriptor(n, **descriptor_params.get(n, {})),
                         DescriptorBinarizer(mode=binarization, n_bins=n_bins), n)

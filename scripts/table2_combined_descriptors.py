@@ -27,7 +27,8 @@ from fabplace.datasets import load_dataset
 from fabplace.evaluation.report import markdown_table, write_csv
 from fabplace.evaluation.run import evaluate_dataset
 from fabplace.images import read_image
-from fabplace.training import extend_models, load_models
+from fabplace.presets import parse_observations
+from fabplace.training import load_models
 
 ROOT = Path(__file__).resolve().parents[1]
 BOW_ROWS = ["bow", "colour", "edge", "bow+colour", "bow+edge", "bow+colour+edge",
@@ -36,12 +37,66 @@ GLOBAL_ROWS = ["colour", "edge", "gist", "hog", "fs", "colour+edge", "gist+hog"]
 BINARIZATION_ROWS = [("bow+colour", "median"), ("bow+colour", "nonzero")]
 
 
-def training_images(ds):
+def training_indices(ds):
+    """Map-side training images (indices into ds.map_images) and their description."""
+    n = len(ds.map_images)
     if ds.name == "lip6-outdoor":
-        return ds.map_images[:460], "lip6-outdoor frames 0-459"
+        return np.arange(460), "lip6-outdoor frames 0-459"
     if ds.name.startswith("nordland"):
-        return ds.map_images[::10], "every 10th nordland reference frame"
-    return ds.map_images, f"{ds.name} reference run"
+        return np.arange(0, n, 10), "every 10th nordland reference frame"
+    return np.arange(n), f"{ds.name} reference run"
+
+
+def encode_once(ds, shipped, descriptor_names):
+    """Word bits and raw descriptors of every map and query image, computed once."""
+    from fabplace.presets import PRESET_DESCRIPTOR_PARAMS
+    from fabplace.descriptors import make_descriptor
+
+    descs = {n: make_descriptor(n, **PRESET_DESCRIPTOR_PARAMS.get(n, {})) for n in descriptor_names}
+    out = {}
+    runs = {"map": ds.map_images}
+    if ds.kind == "traverses":
+        runs["query"] = ds.query_images
+    for run, paths in runs.items():
+        words, raw = [], {n: [] for n in descs}
+        for p in paths:
+            img = read_image(p)
+            words.append(shipped.encoder.encode_features(shipped.encoder.extractor.extract(img)).bits)
+            for n, d in descs.items():
+                raw[n].append(d.compute(img))
+        out[run] = (np.array(words), {n: np.array(v) for n, v in raw.items()})
+    return out
+
+
+def assemble(shipped, cache, preset, mode, train_idx):
+    """Models (encoder, tree, training observations) and observation matrices for a preset."""
+    from fabplace.chow_liu import ChowLiuTree
+    from fabplace.encoder import ObservationEncoder
+    from fabplace.presets import make_groups
+    from fabplace.training import Models
+
+    use_words, names = parse_observations(preset)
+    groups = make_groups(names, binarization=mode)
+    map_words, map_raw = cache["map"]
+    for g in groups:
+        g.binarizer.fit(map_raw[g.name][train_idx])
+
+    def bits(run):
+        words, raw = cache[run]
+        parts = ([words] if use_words else []) + [g.binarizer.transform(raw[g.name]) for g in groups]
+        return np.ascontiguousarray(np.hstack(parts).astype(np.uint8))
+
+    enc = ObservationEncoder(shipped.encoder.extractor if use_words else None,
+                             shipped.encoder.vocabulary if use_words else None, groups)
+    X_map = bits("map")
+    train = X_map[train_idx]
+    tree = ChowLiuTree().fit(train)
+    models = Models(enc, tree, train, f"shipped words + {preset} ({mode})")
+    no_feats = [None] * len(X_map)
+    if "query" in cache:
+        X_q = bits("query")
+        return models, (X_map, no_feats, X_q, [None] * len(X_q))
+    return models, (X_map, no_feats)
 
 
 def main():
@@ -56,16 +111,20 @@ def main():
     rows = []
     for name in args.datasets:
         ds = load_dataset(Path(args.data) / name)
-        train_paths, train_desc = training_images(ds)
-        train = [read_image(p) for p in train_paths]
+        train_idx, train_desc = training_indices(ds)
         presets = GLOBAL_ROWS if name.startswith("nordland") else BOW_ROWS
         jobs = [(p, "quantile_onehot") for p in presets]
         if not name.startswith("nordland"):
             jobs += BINARIZATION_ROWS
+        needed = sorted({d for p, _ in jobs for d in parse_observations(p)[1]})
+        t0 = time.perf_counter()
+        cache = encode_once(ds, shipped, needed)
+        print(f"{name}: encoded words + {needed} in {time.perf_counter() - t0:.0f} s", flush=True)
         for preset, mode in jobs:
             t0 = time.perf_counter()
-            models = extend_models(shipped, train, observations=preset, binarization=mode)
-            m = evaluate_dataset(ds, models, cfg, out / name / f"{preset}-{mode}", plots=False)
+            models, obs = assemble(shipped, cache, preset, mode, train_idx)
+            m = evaluate_dataset(ds, models, cfg, out / name / f"{preset}-{mode}", plots=False,
+                                 observations=obs)
             row = {"dataset": name, "observations": preset, "binarization": mode,
                    "n_bits": models.encoder.n_bits, "accuracy": m["accuracy"],
                    "median_confidence": m["median_confidence"],

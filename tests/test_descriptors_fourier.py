@@ -136,3 +136,18 @@ def test_invalid_inputs():
         estimate_shift(pa, np.full((4, 8), np.nan), 32)
     with pytest.raises(ValueError, match="k1"):
         estimate_shift(pa, pa, 10)
+
+
+def test_row_pooling_keeps_roll_invariance_and_shortens():
+    rng = np.random.default_rng(5)
+    img = rng.integers(0, 256, (48, 64), dtype=np.uint8)
+    fs = FourierSignature(k1=8, n_rows=6)
+    a = fs.compute(img)
+    assert a.shape == (6 * 8,) == (fs.output_length(img.shape),)
+    for q in (1, 7, 33):
+        np.testing.assert_allclose(fs.compute(np.roll(img, q, axis=1)), a, atol=1e-9)
+    # pooling = band means: the DC terms equal the column sums of the band means
+    bands = img.astype(float).reshape(6, 8, 64).mean(axis=1)
+    np.testing.assert_allclose(a[:6], bands.sum(axis=1), rtol=1e-12)
+    with pytest.raises(ValueError, match="n_rows"):
+        FourierSignature(n_rows=100).compute(img)

@@ -185,7 +185,8 @@ class EdgeHistogram(_DescriptorBase):
         # region of a block = region containing its top-left pixel
         row_region = (np.arange(n_by) * b * n_rows_regions) // h
         col_region = (np.arange(n_bx) * b * n_col_regions) // w
-        if len(np.unique(row_region)) < n_rows_regions or len(np.unique(col_region)) < n_col_regions:
+        if (len(np.unique(row_region)) < n_rows_regions
+                or len(np.unique(col_region)) < n_col_regions):
             raise ValueError(
                 f"image of {height} x {width} pixels (enlarged x{factor} to {h} x {w}) with "
                 f"blocks of {b} px leaves a region of the {what} without any block; use a "

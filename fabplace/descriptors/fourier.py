@@ -100,6 +100,10 @@ class FourierSignature(_DescriptorBase):
     homomorphic : bool, default False
         Apply :func:`~fabplace.descriptors.homomorphic.homomorphic_filter` (default
         settings) to the grey image first. Paper A uses FS without the filter.
+    n_rows : int or None, default None
+        Average the image rows into ``n_rows`` horizontal bands first (area resampling
+        along the rows only, so the descriptor stays invariant to column rolls) to keep
+        the descriptor short: ``N_x`` becomes ``n_rows``. None keeps every row.
 
     Attributes
     ----------
@@ -118,9 +122,22 @@ class FourierSignature(_DescriptorBase):
 
     name = "fs"
 
-    def __init__(self, *, k1: int = 16, homomorphic: bool = False):
+    def __init__(self, *, k1: int = 16, homomorphic: bool = False, n_rows: int | None = None):
         self.k1 = k1
         self.homomorphic = homomorphic
+        self.n_rows = n_rows
+
+    def _pool_rows(self, grey: np.ndarray) -> np.ndarray:
+        if self.n_rows is None:
+            return grey
+        n = _check_int("n_rows", self.n_rows, 1)
+        if n > grey.shape[0]:
+            raise ValueError(f"n_rows={n} exceeds the image's {grey.shape[0]} rows")
+        # band means: the same weights for every column, so column rolls commute with it
+        idx = np.minimum((np.arange(grey.shape[0]) + 0.5) // (grey.shape[0] / n), n - 1).astype(int)
+        out = np.zeros((n, grey.shape[1]))
+        np.add.at(out, idx, grey)
+        return out / np.bincount(idx, minlength=n)[:, None]
 
     def _validate(self, n_cols: int) -> tuple[int, bool]:
         return _check_k1(self.k1, n_cols), _check_bool("homomorphic", self.homomorphic)
@@ -151,7 +168,7 @@ class FourierSignature(_DescriptorBase):
             self._validate(int(grey_shape[1]))  # fail before any filtering work
         grey = _prepare_grey(image, _check_bool("homomorphic", self.homomorphic))
         k1, _ = self._validate(grey.shape[1])
-        spec = np.fft.fft(grey, axis=1)[:, :k1]
+        spec = np.fft.fft(self._pool_rows(np.asarray(grey, dtype=np.float64)), axis=1)[:, :k1]
         return np.abs(spec), np.angle(spec)
 
     def compute(self, image) -> np.ndarray:
@@ -180,7 +197,7 @@ class FourierSignature(_DescriptorBase):
         """
         h, w = _image_hw(image_shape)
         k1, _ = self._validate(w)
-        return h * k1
+        return (h if self.n_rows is None else int(self.n_rows)) * k1
 
     estimate_shift = staticmethod(estimate_shift)
 

@@ -11,9 +11,9 @@ Two variants:
        ``w / (0.2 + sqrt(lowpass(w^2)))``;
     3. for every scale ``s`` and orientation ``j < O_s`` the Gabor transfer function
 
-           G = exp(-10 * 0.35 * (f_r / (0.3 / 1.85^s) - 1)^2 - 2 * (16 O_s^2 / 32^2) * pi * dtheta^2)
+           G = exp(-10 * 0.35 * (f_r / f_s - 1)^2 - 2 * (16 O_s^2 / 32^2) * pi * dtheta^2)
 
-       with ``f_r`` the radial frequency in cycles per pixel and
+       with ``f_s = 0.3 / 1.85^s``, ``f_r`` the radial frequency in cycles per pixel and
        ``dtheta = wrap(theta_f + pi j / O_s)`` into ``[-pi, pi]``;
     4. ``r = |IFFT2(FFT2(w) G)|`` averaged over a ``n_blocks x n_blocks`` grid
        (``layout="grid"``) or over ``n_bands`` full-width horizontal bands
@@ -40,7 +40,8 @@ Rescaling and exact rotation invariance
     ``image_size`` rows, without resampling the columns. In the ``"bands"`` layout the
     columns are never padded (all FFTs are circular along them), so every step is
     equivariant to column rolls and the band means are invariant (to floating-point
-    rounding, about 1e-13). ``"paya"`` filters with wrap-around padding along the columns
+    rounding, about 1e-13). ``"paya"`` convolves with OpenCV's kernels through FFTs that
+    are circular along the columns (the same as a wrap-around border; rows are mirrored)
     and keeps the 2x level at full column resolution (rows decimated, kernel columns
     dilated by 2, which is the downsampled response evaluated at both column phases),
     so it is invariant to every shift, odd ones included. The ``"grid"`` layout pads
@@ -187,12 +188,15 @@ def _gabor_bank(shape: tuple[int, int], col_scale: float, orientations) -> np.nd
 
 
 def _paya_kernels(wavelength: float, theta: float) -> tuple[np.ndarray, np.ndarray]:
-    """Even and odd Gabor kernels from OpenCV, even one made zero-mean, L1-normalised."""
+    """Even and odd Gabor kernels from OpenCV; the even one is made zero-mean (Morlet
+    correction) and both are scaled so that the Gaussian envelope sums to 1."""
     sigma = _PAYA_SIGMA_PER_WAVELENGTH * wavelength
     half = int(math.ceil(3.0 * sigma / min(_PAYA_GAMMA, 1.0)))
     ksize = (2 * half + 1, 2 * half + 1)
-    even = cv2.getGaborKernel(ksize, sigma, theta, wavelength, _PAYA_GAMMA, 0.0, ktype=cv2.CV_64F)
-    odd = cv2.getGaborKernel(ksize, sigma, theta, wavelength, _PAYA_GAMMA, math.pi / 2, ktype=cv2.CV_64F)
+    even, odd = (
+        cv2.getGaborKernel(ksize, sigma, theta, wavelength, _PAYA_GAMMA, psi, ktype=cv2.CV_64F)
+        for psi in (0.0, math.pi / 2)
+    )
     envelope = np.hypot(even, odd)  # cos^2 + sin^2 = 1: the Gaussian envelope itself
     even = even - envelope * (even.sum() / envelope.sum())  # no response to flat areas
     norm = envelope.sum()
@@ -415,14 +419,15 @@ class Gist(_DescriptorBase):
             out = self._lmgist(grey, p)
         return np.ascontiguousarray(out.ravel(), dtype=np.float64)
 
-    def _bank(self, shape: tuple[int, int], col_scale: float, orientations) -> np.ndarray:
+    def _cached(self, key, build):
+        """Filter bank for ``key`` from the per-instance cache, built on a miss."""
         cache = self.__dict__.setdefault("_filter_cache", {})
-        key = (shape, float(col_scale), orientations)
         bank = cache.get(key)
         if bank is None:
-            while len(cache) >= _CACHE_SIZE:
-                cache.pop(next(iter(cache)))
-            bank = cache[key] = _gabor_bank(shape, col_scale, orientations)
+            bank = build()
+            if len(cache) >= _CACHE_SIZE:
+                cache.clear()  # atomic, unlike popping while another thread iterates
+            cache[key] = bank
         return bank
 
     def _lmgist(self, grey: np.ndarray, p: _Params) -> np.ndarray:
@@ -438,7 +443,10 @@ class Gist(_DescriptorBase):
         img = _prefilter(img, p.fc, col_scale, circular)
         br, bc = p.boundary, (0 if circular else p.boundary)
         padded = np.pad(img, ((br, br), (bc, bc)), mode="symmetric")
-        bank = self._bank(padded.shape, col_scale, p.orientations)
+        bank = self._cached(
+            ("lmgist", padded.shape, float(col_scale), p.orientations),
+            lambda: _gabor_bank(padded.shape, col_scale, p.orientations),
+        )
         spectrum = sfft.fft2(padded)
         resp = np.empty((bank.shape[0], n_rows, w))
         step = 8  # filters per inverse FFT batch: bounds the temporary complex array
@@ -450,23 +458,21 @@ class Gist(_DescriptorBase):
 
     def _paya_bank(self, shape, level: int, p: _Params) -> np.ndarray:
         """Spectra of the complex (even + i odd) Gabor kernels of one level, cached."""
-        cache = self.__dict__.setdefault("_filter_cache", {})
-        key = ("paya", shape, level, p.paya_orientations, p.paya_wavelength)
-        bank = cache.get(key)
-        if bank is None:
+
+        def build():
             m3 = p.paya_orientations
-            bank = np.empty((m3,) + shape, dtype=np.complex128)
+            bank = np.empty((m3,) + tuple(shape), dtype=np.complex128)
             for j in range(m3):
                 # cv2's theta is the wave-vector angle with rows pointing down
                 even, odd = _paya_kernels(p.paya_wavelength, -math.pi * j / m3)
                 kernel = even + 1j * odd
                 if level == 1:
                     kernel = _dilate_columns(kernel)
-                bank[j] = _kernel_spectrum(kernel, shape)
-            while len(cache) >= _CACHE_SIZE:
-                cache.pop(next(iter(cache)))
-            cache[key] = bank
-        return bank
+                bank[j] = _kernel_spectrum(kernel, tuple(shape))
+            return bank
+
+        key = ("paya", tuple(shape), level, p.paya_orientations, p.paya_wavelength)
+        return self._cached(key, build)
 
     def _paya(self, grey: np.ndarray, p: _Params) -> np.ndarray:
         circular = p.layout == "bands"
@@ -495,7 +501,7 @@ class Gist(_DescriptorBase):
 
 def _dilate_columns(kernel: np.ndarray) -> np.ndarray:
     """Insert a zero column between kernel columns (filtering at half column pitch)."""
-    out = np.zeros((kernel.shape[0], 2 * kernel.shape[1] - 1))
+    out = np.zeros((kernel.shape[0], 2 * kernel.shape[1] - 1), dtype=kernel.dtype)
     out[:, ::2] = kernel
     return out
 
