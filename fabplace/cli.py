@@ -235,13 +235,12 @@ def cmd_query(args) -> int:
 
 def cmd_evaluate(args) -> int:
     from .datasets import load_dataset
-    from .evaluation.report import markdown_table
-    from .evaluation.run import TABLE_COLUMNS, evaluate_dataset
+    from .evaluation.run import evaluate_dataset
 
     cfg = _config(args)
     dataset = load_dataset(args.dataset)
     models = _models(args)
-    metrics = evaluate_dataset(dataset, models, cfg, args.out, progress=not args.quiet, plots=not args.no_plots)
+    evaluate_dataset(dataset, models, cfg, args.out, progress=not args.quiet, plots=not args.no_plots)
     print((Path(args.out) / "metrics.md").read_text())
     print(f"outputs in {args.out}: metrics.json, metrics.md, metrics.csv, detections.csv"
           + ("" if args.no_plots else ", pr_curve.png, posterior_matrix.png"))

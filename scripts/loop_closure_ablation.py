@@ -9,7 +9,6 @@ consistency, with the motion prior, with the sampled new place, naive Bayes.
 Writes ablation.md, ablation.csv, ablation.json in --out.
 """
 import argparse
-import copy
 import json
 import time
 from pathlib import Path

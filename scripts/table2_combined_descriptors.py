@@ -35,6 +35,8 @@ BOW_ROWS = ["bow", "colour", "edge", "bow+colour", "bow+edge", "bow+colour+edge"
             "gist", "hog", "fs", "bow+gist", "bow+hog"]
 GLOBAL_ROWS = ["colour", "edge", "gist", "hog", "fs", "colour+edge", "gist+hog"]
 BINARIZATION_ROWS = [("bow+colour", "median"), ("bow+colour", "nonzero")]
+#: rows repeated with a detector model per group, estimated from consecutive training frames
+PER_GROUP_DETECTOR_ROWS = ["bow+colour", "bow+colour+edge", "bow+gist"]
 
 
 def training_indices(ds):
@@ -66,6 +68,26 @@ def encode_once(ds, shipped, descriptor_names):
                 raw[n].append(d.compute(img))
         out[run] = (np.array(words), {n: np.array(v) for n, v in raw.items()})
     return out
+
+
+def per_group_detector(models, train_idx):
+    """Per-bit detector arrays: words keep 0.39 / 0.005, each group gets the estimate of
+    :func:`fabplace.binarize.estimate_detector_model` from consecutive training frames."""
+    from fabplace.binarize import estimate_detector_model
+
+    X = models.training_observations
+    consecutive = np.flatnonzero(np.diff(train_idx) == 1)
+    a, b = X[consecutive], X[consecutive + 1]
+    pe = np.full(X.shape[1], 0.39)
+    pa = np.full(X.shape[1], 0.005)
+    parts = []
+    for name, sl in models.encoder.group_slices().items():
+        if name == "bow":
+            continue
+        e, n = estimate_detector_model(a[:, sl], b[:, sl])
+        pe[sl], pa[sl] = e, n
+        parts.append(f"{name} {e:.2f} / {n:.3f}")
+    return pe.tolist(), pa.tolist(), "per group: " + ", ".join(parts)
 
 
 def assemble(shipped, cache, preset, mode, train_idx):
@@ -113,19 +135,26 @@ def main():
         ds = load_dataset(Path(args.data) / name)
         train_idx, train_desc = training_indices(ds)
         presets = GLOBAL_ROWS if name.startswith("nordland") else BOW_ROWS
-        jobs = [(p, "quantile_onehot") for p in presets]
+        jobs = [(p, "quantile_onehot", False) for p in presets]
         if not name.startswith("nordland"):
-            jobs += BINARIZATION_ROWS
-        needed = sorted({d for p, _ in jobs for d in parse_observations(p)[1]})
+            jobs += [(p, m, False) for p, m in BINARIZATION_ROWS]
+            jobs += [(p, "quantile_onehot", True) for p in PER_GROUP_DETECTOR_ROWS]
+        needed = sorted({d for p, _, _ in jobs for d in parse_observations(p)[1]})
         t0 = time.perf_counter()
         cache = encode_once(ds, shipped, needed)
         print(f"{name}: encoded words + {needed} in {time.perf_counter() - t0:.0f} s", flush=True)
-        for preset, mode in jobs:
+        for preset, mode, per_group in jobs:
             t0 = time.perf_counter()
             models, obs = assemble(shipped, cache, preset, mode, train_idx)
-            m = evaluate_dataset(ds, models, cfg, out / name / f"{preset}-{mode}", plots=False,
-                                 observations=obs)
-            row = {"dataset": name, "observations": preset, "binarization": mode,
+            run_cfg = cfg
+            detector = "0.39 / 0.005 for every bit"
+            if per_group:
+                pe, pa, detector = per_group_detector(models, train_idx)
+                run_cfg = {**cfg, "fabmap": {**cfg["fabmap"], "p_obs_given_exists": pe, "p_obs_given_absent": pa}}
+            m = evaluate_dataset(ds, models, run_cfg,
+                                 out / name / f"{preset}-{mode}{'-pergroup' if per_group else ''}",
+                                 plots=False, observations=obs)
+            row = {"dataset": name, "observations": preset, "binarization": mode, "detector": detector,
                    "n_bits": models.encoder.n_bits, "accuracy": m["accuracy"],
                    "median_confidence": m["median_confidence"],
                    "median_log10_confidence": m["median_log10_confidence"],
@@ -136,7 +165,7 @@ def main():
             print(json.dumps(row), flush=True)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "table2.csv", rows)
-    cols = ["dataset", "observations", "binarization", "n_bits", "accuracy", "median_confidence",
+    cols = ["dataset", "observations", "binarization", "detector", "n_bits", "accuracy", "median_confidence",
             "median_log10_confidence", "recall_at_100_precision", "average_precision", "training"]
     (out / "table2.md").write_text("# Recognition accuracy and confidence per observation preset\n\n"
                                    + __doc__.split("Protocol (stated in the output):")[1].split("    python")[0]

@@ -38,7 +38,7 @@ import math
 import numpy as np
 
 from ..images import as_image
-from .colour import (
+from ._base import (
     _DescriptorBase,
     _check_bool,
     _check_choice,

@@ -16,7 +16,8 @@ import logging
 
 import numpy as np
 
-from .homomorphic import _check_bool, _check_int, _DescriptorBase, _image_hw, _prepare_grey
+from ._base import _DescriptorBase, _image_hw
+from .homomorphic import _check_bool, _check_int, _prepare_grey
 
 logger = logging.getLogger(__name__)
 

@@ -58,7 +58,7 @@ import numpy as np
 import scipy.fft as sfft
 
 from ..images import to_grey
-from .colour import (
+from ._base import (
     _DescriptorBase,
     _check_bool,
     _check_choice,

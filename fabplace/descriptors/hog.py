@@ -15,13 +15,8 @@ import cv2
 import numpy as np
 
 from ..exceptions import FabplaceError
-from .homomorphic import (
-    _check_bool,
-    _check_int,
-    _DescriptorBase,
-    _image_hw,
-    _prepare_grey,
-)
+from ._base import _DescriptorBase, _image_hw
+from .homomorphic import _check_bool, _check_int, _prepare_grey
 
 logger = logging.getLogger(__name__)
 

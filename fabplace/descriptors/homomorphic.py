@@ -14,10 +14,8 @@ grey conversion plus optional filtering) shared by the descriptors of paper A
 """
 from __future__ import annotations
 
-import inspect
 import logging
 import numbers
-from typing import Any
 
 import numpy as np
 import scipy.fft
@@ -93,76 +91,6 @@ def _prepare_grey(image, homomorphic: bool) -> np.ndarray:
     if homomorphic:
         grey = homomorphic_filter(grey)
     return grey
-
-
-def _image_hw(image_shape) -> tuple[int, int]:
-    try:
-        shape = tuple(int(s) for s in image_shape)
-    except TypeError as exc:
-        raise TypeError(f"image_shape must be a tuple like (H, W); got {image_shape!r}") from exc
-    if len(shape) not in (2, 3) or (len(shape) == 3 and shape[2] not in (1, 3, 4)):
-        raise ValueError(f"image_shape must be (H, W) or (H, W, C); got {image_shape!r}")
-    if shape[0] < 1 or shape[1] < 1:
-        raise ValueError(f"image_shape has a zero size: {image_shape!r}")
-    return shape[0], shape[1]
-
-
-class _DescriptorBase:
-    """get_params / set_params / repr / equality of the paper-A descriptors."""
-
-    name: str = ""
-
-    @classmethod
-    def _param_names(cls) -> list[str]:
-        sig = inspect.signature(cls.__init__)
-        return [p for p in sig.parameters if p != "self"]
-
-    def get_params(self, deep: bool = True) -> dict[str, Any]:
-        """Constructor parameters as a JSON-serialisable dict.
-
-        Returns
-        -------
-        dict
-            ``{name: value}``; ``type(self)(**params)`` rebuilds the descriptor
-            (tuples are returned as lists, which the constructor accepts too).
-        """
-        out: dict[str, Any] = {}
-        for p in self._param_names():
-            out[p] = _jsonable(getattr(self, p))
-        return out
-
-    def set_params(self, **params) -> "_DescriptorBase":
-        """Set constructor parameters (scikit-learn style); returns ``self``."""
-        valid = set(self._param_names())
-        for k, v in params.items():
-            if k not in valid:
-                raise ValueError(
-                    f"invalid parameter {k!r} for {type(self).__name__}; valid: {sorted(valid)}"
-                )
-            setattr(self, k, v)
-        return self
-
-    def __repr__(self) -> str:
-        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
-        return f"{type(self).__name__}({args})"
-
-    def __eq__(self, other) -> bool:
-        return type(self) is type(other) and self.get_params() == other.get_params()
-
-    def __hash__(self) -> int:
-        return hash((type(self).__name__, repr(sorted(self.get_params().items()))))
-
-
-def _jsonable(v):
-    if isinstance(v, (bool, np.bool_)):
-        return bool(v)
-    if isinstance(v, numbers.Integral):
-        return int(v)
-    if isinstance(v, numbers.Real):
-        return float(v)
-    if isinstance(v, (tuple, list)):
-        return [_jsonable(x) for x in v]
-    return v
 
 
 # --------------------------------------------------------------------------- filter

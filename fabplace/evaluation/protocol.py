@@ -4,14 +4,12 @@ from __future__ import annotations
 
 import logging
 import time
-from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
 
 from ..fabmap import FabMap
 from ..loop_closure import LoopClosureDetector, LoopClosureResult
-from ..geometry import verify_pair
 from ..posterior import log_posterior, posterior
 from ..progress import progress_bar
 from .metrics import (
