@@ -72,24 +72,25 @@ def _config(args) -> dict:
 def _models(args):
     from .training import extend_models, load_models, train_models
 
-    observations = getattr(args, "observations", None) or "bow"
+    observations = getattr(args, "observations", None)
     binarization = getattr(args, "binarization", None) or "quantile_onehot"
     if getattr(args, "train", None):
         images = _training_images(args.train, getattr(args, "train_frames", None))
-        logger.info("training models (%s) on %d images", observations, len(images))
-        return train_models(images, observations=observations, binarization=binarization,
+        logger.info("training models (%s) on %d images", observations or "bow", len(images))
+        return train_models(images, observations=observations or "bow", binarization=binarization,
                             extractor=args.extractor, n_words=args.n_words,
                             random_state=args.seed, progress=not args.quiet)
     models = load_models(getattr(args, "models", None) or None, getattr(args, "models_name", "default"))
     if getattr(args, "train_groups", None):
         images = _training_images(args.train_groups, getattr(args, "train_frames", None))
-        return extend_models(models, images, observations=observations, binarization=binarization,
-                             progress=not args.quiet)
-    if observations != "bow" and not models.encoder.groups:
+        return extend_models(models, images, observations=observations or models.encoder.preset,
+                             binarization=binarization, progress=not args.quiet)
+    if observations and observations != models.encoder.preset:
         raise SystemExit(
-            f"fabplace: --observations {observations} needs training images for its binarizers and "
-            "Chow-Liu tree: add --train-groups DIR (keeps the vocabulary) or --train DIR, "
-            "e.g. --train-groups ../shared/data/lip6-outdoor --train-frames 0:460"
+            f"fabplace: the models in {models.source} encode {models.encoder.preset!r}, not "
+            f"{observations!r}; --observations {observations} needs training images for its "
+            "binarizers and Chow-Liu tree: add --train-groups DIR (keeps the vocabulary) or "
+            "--train DIR, e.g. --train-groups ../shared/data/lip6-outdoor --train-frames 0:460"
         )
     return models
 
@@ -288,9 +289,9 @@ def _add_models(p, *, train=True):
         p.add_argument("--extractor", choices=["sift", "orb"], default="sift", help="features for --train")
         p.add_argument("--n-words", type=int, default=1500, help="vocabulary size for --train")
         p.add_argument("--seed", type=int, default=0, help="random seed for --train")
-        p.add_argument("--observations", default="bow", metavar="PRESET",
+        p.add_argument("--observations", metavar="PRESET",
                        help="what an observation is made of: bow, colour, edge, gist, hog, fs or a "
-                            "'+' combination such as bow+colour+edge (default: bow)")
+                            "'+' combination such as bow+colour+edge (default: what --models encode)")
         p.add_argument("--binarization", choices=["quantile_onehot", "median", "nonzero"],
                        default="quantile_onehot", help="global descriptor -> bits (default: quantile_onehot)")
         p.add_argument("--train-groups", nargs="+", metavar="DIR",

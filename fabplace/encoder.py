@@ -140,6 +140,11 @@ class ObservationEncoder:
         self._check()
         return self.n_words + sum(g.n_bits for g in self.groups)
 
+    @property
+    def preset(self) -> str:
+        """The observation preset this encoder implements, e.g. ``"bow+colour+edge"``."""
+        return "+".join((["bow"] if self.uses_words else []) + [g.name for g in self.groups])
+
     def group_slices(self) -> dict[str, slice]:
         """Bit range of each part of the observation: ``"bow"`` then each group's name."""
         self._check()
@@ -262,7 +267,7 @@ class ObservationEncoder:
     def get_config(self) -> dict:
         """JSON-serialisable description of the observation layout."""
         self._check()
-        cfg: dict = {"groups": [], "layout": {k: [v.start, v.stop] for k, v in self.group_slices().items()}}
+        cfg: dict = {"preset": self.preset, "groups": [], "layout": {k: [v.start, v.stop] for k, v in self.group_slices().items()}}
         if self.uses_words:
             cfg["extractor"] = {"name": self.extractor.name, "params": self.extractor.get_params()}
             cfg["vocabulary"] = {

@@ -25,6 +25,12 @@ def test_shipped_models_are_consistent(shipped):
     assert shipped.encoder.n_bits == shipped.tree.n_words_ == shipped.training_observations.shape[1]
     assert shipped.encoder.extractor.name == "sift"
     assert 1000 <= shipped.encoder.n_words <= 2000
+    assert shipped.encoder.preset == "bow+colour+edge"
+    # the words-only bundle shares the same vocabulary
+    bow = load_models(name="bow")
+    assert bow.encoder.preset == "bow"
+    assert np.array_equal(bow.encoder.vocabulary.words_, shipped.encoder.vocabulary.words_)
+    assert np.array_equal(bow.training_observations, shipped.training_observations[:, : bow.encoder.n_bits])
 
 
 def test_encode_path_and_array_agree(shipped):
@@ -35,13 +41,17 @@ def test_encode_path_and_array_agree(shipped):
     b = shipped.encoder.encode(read_image(path))
     assert np.array_equal(a.bits, b.bits)
     assert a.bits.dtype == np.uint8 and a.bits.shape == (shipped.encoder.n_bits,)
-    assert np.array_equal(np.flatnonzero(a.bits), a.words)
+    assert np.array_equal(np.flatnonzero(a.bits[: shipped.encoder.n_words]), a.words)
     assert a.words.size > 50
 
 
 def test_blank_image_gives_empty_observation(shipped):
     obs = shipped.encoder.encode(np.full((120, 160, 3), 128, np.uint8))
-    assert obs.features.n == 0 and obs.words.size == 0 and not obs.bits.any()
+    assert obs.features.n == 0 and obs.words.size == 0
+    assert not obs.bits[: shipped.encoder.n_words].any()
+    # the global descriptors still describe a blank image: one bit per kept dimension
+    n_dims = sum(len(g.binarizer.kept_dims_) for g in shipped.encoder.groups)
+    assert obs.bits[shipped.encoder.n_words:].sum() == n_dims
 
 
 def test_unreadable_image_is_a_clear_error(shipped, tmp_path):
@@ -101,5 +111,5 @@ def test_mismatched_bundle_is_refused(tmp_path, shipped):
 
 def test_observation_tree_size_mismatch(shipped):
     fm = FabMap(shipped.tree)
-    with pytest.raises(ValueError, match="1500"):
+    with pytest.raises(ValueError, match=str(shipped.tree.n_words_)):
         fm.compare(np.zeros((1, 1000), np.uint8))

@@ -52,7 +52,7 @@ def test_global_only_pipeline_saves_loads_and_encodes_identically(tmp_path):
 
 
 def test_extend_shipped_words_with_colour():
-    shipped = load_models()
+    shipped = load_models(name="bow")
     models = extend_models(shipped, IMAGES[:24], observations="bow+colour")
     enc = models.encoder
     assert enc.n_words == shipped.encoder.n_words
