@@ -41,11 +41,12 @@ def main():
     ap.add_argument("dataset")
     ap.add_argument("--out", required=True)
     ap.add_argument("--models")
+    ap.add_argument("--models-name", default="default", help="bundle name in --models (e.g. bow)")
     ap.add_argument("--only", nargs="*", help="variant names to run")
     ap.add_argument("--set", action="append", default=[], help="extra override for every variant")
     args = ap.parse_args()
     ds = load_dataset(args.dataset)
-    models = load_models(args.models)
+    models = load_models(args.models, args.models_name)
     t0 = time.perf_counter()
     mobs, mfeats = models.encoder.encode_many(ds.map_images, progress=True)
     if ds.kind == "traverses":

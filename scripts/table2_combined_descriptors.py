@@ -183,7 +183,9 @@ def _plot(rows, path):
     for k, ds in enumerate(datasets):
         ax = fig.add_subplot(len(datasets), 1, k + 1)
         sub = [r for r in rows if r["dataset"] == ds]
-        labels = [r["observations"] + ("" if r["binarization"] == "quantile_onehot" else f" ({r['binarization']})") for r in sub]
+        labels = [r["observations"] + ("" if r["binarization"] == "quantile_onehot" else f" ({r['binarization']})")
+                  + (" (per-group detector)" if str(r.get("detector", "")).startswith("per group") else "")
+                  for r in sub]
         x = np.arange(len(sub))
         ax.bar(x - 0.2, [r["accuracy"] for r in sub], 0.4, label="top-1 accuracy")
         ax.bar(x + 0.2, [r["average_precision"] for r in sub], 0.4, label="average precision")

@@ -31,9 +31,11 @@ def models():
 def test_lip6_outdoor_loop_closure(models, tmp_path):
     ds = _dataset("lip6-outdoor")
     m = evaluate_dataset(ds, models, resolve_config(), tmp_path, plots=False)
-    # measured: recall@100%P 0.745, AP 0.897 (tolerance 10); DBoW3 peer 0.64 / 0.85
-    assert m["recall_at_100_precision"] >= 0.70
-    assert m["average_precision"] >= 0.85
+    # measured: recall@100%P 0.922, AP 0.922 (tolerance 10; words-only bundle 0.745 / 0.897);
+    # DBoW3 peer 0.64 / 0.85
+    assert m["recall_at_100_precision"] >= 0.88
+    assert m["average_precision"] >= 0.88
+    assert m["accuracy"] >= 0.80
     assert m["precision_at_threshold"] >= 0.99
     assert m["n_queries"] == 1063 and m["n_positives"] == 603
     assert m["match_tolerance_frames"] == 10 and m["strict"]["match_tolerance_frames"] == 0
@@ -46,8 +48,9 @@ def test_lip6_outdoor_loop_closure(models, tmp_path):
 def test_corridor_traverse_localisation(models, tmp_path):
     ds = _dataset("corridor")
     m = evaluate_dataset(ds, models, resolve_config(), tmp_path, plots=False)
-    # measured: top-1 0.225, AP 0.128 (openFABMAP peer 0.25 / 0.09, DBoW3 0.46 / 0.31)
-    assert m["accuracy"] >= 0.19
-    assert m["average_precision"] >= 0.10
+    # measured: top-1 0.387, AP 0.176 with models trained on lip6 only (words-only bundle
+    # 0.225 / 0.128; openFABMAP peer 0.25 / 0.09, DBoW3 0.46 / 0.31)
+    assert m["accuracy"] >= 0.34
+    assert m["average_precision"] >= 0.15
     assert m["n_queries"] == 111 and m["n_positives"] == 111
     assert np.isfinite(m["median_log10_confidence"])
