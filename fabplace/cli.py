@@ -130,9 +130,10 @@ def cmd_train(args) -> int:
 
     images = _training_images(args.images, args.frames)
     t0 = time.perf_counter()
-    models = train_models(images, extractor=args.extractor, n_words=args.n_words,
+    models = train_models(images, observations=args.observations, binarization=args.binarization,
+                          extractor=args.extractor, n_words=args.n_words,
                           random_state=args.seed, progress=not args.quiet)
-    paths = save_models(models, args.out, args.name, params={
+    paths = save_models(models, args.out, args.name, params={"observations": args.observations,
         "images": [str(p) for p in images], "extractor": args.extractor, "n_words": args.n_words,
         "seed": args.seed})
     print(f"trained {args.n_words}-word {args.extractor} vocabulary and Chow-Liu tree on "
@@ -391,6 +392,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("images", nargs="+", help="image files, folders or datasets")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--name", default="default", help="file stem (default: default)")
+    p.add_argument("--observations", default="bow", metavar="PRESET",
+                   help="observation preset, e.g. bow or bow+colour+edge (default: bow)")
+    p.add_argument("--binarization", choices=["quantile_onehot", "median", "nonzero"],
+                   default="quantile_onehot")
     p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
     p.add_argument("--extractor", choices=["sift", "orb"], default="sift")
     p.add_argument("--n-words", type=int, default=1500)

@@ -98,3 +98,13 @@ def test_evaluate_with_training_first(tmp_path, capsys):
     m = json.loads((out / "metrics.json").read_text())
     assert m["models"] == "trained on 12 images (bow)"
     assert m["n_queries"] == 48
+
+
+def test_train_command_with_a_global_preset(tmp_path, capsys):
+    out = tmp_path / "m"
+    assert main(["train", str(DEMO / "images"), "--frames", "0:12", "--observations", "colour",
+                 "--out", str(out), "--name", "c", "-q"]) == 0
+    from fabplace.training import load_models
+
+    models = load_models(out, "c")
+    assert models.encoder.preset == "colour" and models.training_observations.shape[0] == 12
