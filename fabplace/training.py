@@ -3,7 +3,6 @@ from __future__ import annotations
 
 import logging
 from dataclasses import dataclass
-from importlib import resources
 from pathlib import Path
 from typing import Sequence
 
@@ -155,15 +154,16 @@ def _fit_tree(encoder, images, feats, smoothing_eps, source) -> "Models":
 
 
 def shipped_model_dir() -> Path:
-    """Folder of the shipped vocabularies (the repository's ``vocab/``)."""
-    try:
-        root = resources.files("fabplace.vocab")
-        path = Path(str(root))
-        if (path / f"{DEFAULT_MODEL_NAME}.encoder.npz").exists():
-            return path
-    except (ModuleNotFoundError, TypeError):
-        pass
-    return Path(__file__).resolve().parents[1] / "vocab"
+    """Folder of the shipped vocabularies.
+
+    Installed copies carry them as ``fabplace/vocab/`` (the repository's ``vocab/`` mapped as
+    package data); an editable install or a source checkout reads the repository's ``vocab/``.
+    """
+    here = Path(__file__).resolve().parent
+    for candidate in (here / "vocab", here.parent / "vocab"):
+        if (candidate / f"{DEFAULT_MODEL_NAME}.encoder.npz").exists():
+            return candidate
+    return here.parent / "vocab"
 
 
 def load_models(directory=None, name: str = DEFAULT_MODEL_NAME) -> Models:

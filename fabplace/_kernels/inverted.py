@@ -1,0 +1,100 @@
+"""FAB-MAP 2.0 inverted-index kernels (ALGORITHMS.md section 12).
+
+Postings live in one int32 pool: word q owns ``pool[start[q] : start[q] + count[q]]`` (the
+place ids with Lz_q = 1). A query visits only the postings of its observed words and of the
+tree children of those words, accumulating per-place corrections into a scratch array that
+the caller resets afterwards (only the touched entries, so a query costs O(postings visited)
+and not O(n_places)).
+"""
+import numpy as np
+
+from . import jit
+
+
+def _accumulate(words, z, kparent, start, count, pool, child_indptr, child_indices,
+                d2, d3, d4, acc, mark, touched):
+    """Corrections of every place touched by one query.
+
+    Parameters
+    ----------
+    words : ndarray of int64, shape (n_obs,)
+        Observed words (z_q = 1).
+    z : ndarray of uint8, shape (V,)
+        The query.
+    kparent : ndarray of int64, shape (V,)
+        Parent word, the word itself for a root (then d3 == d4, so the choice is moot).
+    start, count : ndarray of int64, shape (V,)
+        Posting segment of each word in ``pool``.
+    pool : ndarray of int32
+        Place ids.
+    child_indptr : ndarray of int64, shape (V + 1,); child_indices : ndarray of int64
+        Tree children of each word (CSR); empty under naive Bayes (d2 = 0 there).
+    d2, d3, d4 : ndarray of float64, shape (V,)
+        Per-word deltas.
+    acc : ndarray of float64, shape (>= n_places,)
+        Scratch: on return acc[i] holds the correction of each touched place i.
+    mark : ndarray of uint8, shape (>= n_places,)
+        Scratch, all 0 on entry; on return 1 exactly at the touched places.
+    touched : ndarray of int32, shape (>= n_places,)
+        On return ``touched[:n_touched]`` lists the touched places (first-touch order).
+
+    Returns
+    -------
+    n_touched : int
+    visited : int
+        Postings visited (the cost of the query).
+    """
+    n_t = 0
+    visited = 0
+    for t in range(words.size):
+        q = words[t]
+        w = d4[q] if z[kparent[q]] != 0 else d3[q]
+        s = start[q]
+        m = count[q]
+        visited += m
+        for j in range(s, s + m):
+            i = pool[j]
+            if mark[i] == 0:
+                mark[i] = 1
+                touched[n_t] = i
+                n_t += 1
+                acc[i] = w
+            else:
+                acc[i] += w
+        for cc in range(child_indptr[q], child_indptr[q + 1]):
+            c = child_indices[cc]
+            if z[c] != 0:
+                continue
+            w2 = d2[c]
+            s = start[c]
+            m = count[c]
+            visited += m
+            for j in range(s, s + m):
+                i = pool[j]
+                if mark[i] == 0:
+                    mark[i] = 1
+                    touched[n_t] = i
+                    n_t += 1
+                    acc[i] = w2
+                else:
+                    acc[i] += w2
+    return n_t, visited
+
+
+def _top_untouched(order, valid, mark, k, out):
+    """First ``k`` places of ``order`` that are valid and untouched; returns how many."""
+    n = 0
+    if k <= 0:
+        return 0
+    for j in range(order.size):
+        i = order[j]
+        if valid[i] != 0 and mark[i] == 0:
+            out[n] = i
+            n += 1
+            if n == k:
+                break
+    return n
+
+
+_accumulate_jit = jit(_accumulate)
+_top_untouched_jit = jit(_top_untouched)
