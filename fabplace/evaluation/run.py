@@ -167,7 +167,8 @@ def evaluate_dataset(
         ]
         write_csv(out / "detections.csv", detections)
         if plots:
-            _plots(out, {"queries": m["_curve"]}, m["_posterior"], dataset.ground_truth, m["_best"], m["_correct"], dataset.name)
+            _plots(out, {"queries": m["_curve"]}, m["_posterior"], dataset.ground_truth, m["_detections"],
+                   m["_correct"], dataset.name)
     else:  # the loader refuses other kinds already
         raise ValueError(f"unknown dataset kind {dataset.kind!r}")
     metrics["seconds_total"] = time.perf_counter() - t_start

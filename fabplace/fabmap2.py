@@ -1,0 +1,687 @@
+"""FAB-MAP 2.0: inverted-index inference over binary location models (ALGORITHMS.md section 12).
+
+A :class:`FabMap2` place has a binary model Lz (the OR of its observations). Scores are
+*relative*: the FAB-MAP 1.0 log-likelihood (section 10, the place model being the one-image
+model pi(Lz)) minus the per-query constant ``baseline(z) = sum_q L(z_q, z_pq, 0)`` (the score
+of a place that saw nothing). For one-image places they equal ``FabMap.log_likelihood`` minus
+that constant, so posteriors are identical. A query touches only the postings of its observed
+words and of their tree children; untouched places keep their default score, and the
+normaliser over the defaults is maintained incrementally.
+Results use openFABMAP's layout: column 0 = new place, column j + 1 = place j.
+"""
+from __future__ import annotations
+
+import logging
+import numbers
+import threading
+
+import numpy as np
+from scipy.special import logsumexp
+from sklearn.utils import check_random_state
+
+from ._kernels.inverted import _accumulate_jit, _top_untouched_jit
+from .chow_liu import ChowLiuTree, _check_binary
+from .exceptions import NotFittedError
+from .fabmap import _MODELS, _NEW_PLACE, _detector_array, _term_tables, _updated_models
+from .posterior import PlaceMatch, log_posterior, posterior
+
+logger = logging.getLogger(__name__)
+
+__all__ = ["FabMap2"]
+
+# untouched mass = S_all * (1 - r), r = touched defaults / all defaults; above this r the
+# subtraction loses too many digits and the untouched defaults are summed explicitly
+_CANCEL_RATIO = 1.0 - 1e-3
+
+
+def _grown(arr, need, fill=None):
+    """``arr`` with capacity >= need (geometric growth, used prefix copied)."""
+    if need <= arr.shape[0]:
+        return arr
+    cap = max(need, 2 * arr.shape[0], 16)
+    out = np.empty(cap, dtype=arr.dtype) if fill is None else np.full(cap, fill, dtype=arr.dtype)
+    out[: arr.shape[0]] = arr
+    return out
+
+
+def _log_terms(tables, prior, pzge, pzgne):
+    """L[q, a, b, c] = log p(z_q = a | z_p = b, one-image place model with Lz_q = c)."""
+    V = prior.size
+    pis = [_updated_models(prior[None, :], np.full((1, V), c, dtype=np.uint8), pzge, pzgne)[0]
+           for c in (0, 1)]
+    L = np.empty((V, 2, 2, 2))
+    with np.errstate(divide="ignore"):
+        for c, pi in enumerate(pis):
+            L[..., c] = np.log(tables[..., 0] * (1.0 - pi)[:, None, None]
+                               + tables[..., 1] * pi[:, None, None])
+    return L
+
+
+class _InvertedIndex:
+    """Appendable inverted index of binary place models with incremental defaults.
+
+    Postings: one int32 pool, a segment per word with spare capacity; a full segment moves to
+    the end of the pool with twice the capacity, and the pool is compacted when more than half
+    of it is abandoned segments. Top-k of untouched places: the places sorted by default at the
+    last rebuild (``order``) plus the places added or changed since (``recent``); rebuilt, with
+    an exact recomputation of ``S_all`` = logsumexp(defaults), when ``recent`` grows past
+    max(1024, n / 32).
+    """
+
+    def __init__(self, V, d1, d2, d3, d4, kparent, child_indptr, child_indices):
+        self.V = V
+        self.d1, self.d2, self.d3, self.d4 = d1, d2, d3, d4
+        self.kparent = kparent
+        self.child_indptr, self.child_indices = child_indptr, child_indices
+        self.start = np.zeros(V, dtype=np.int64)
+        self.cap = np.zeros(V, dtype=np.int64)
+        self.count = np.zeros(V, dtype=np.int64)
+        self.pool = np.empty(0, dtype=np.int32)
+        self.pool_used = 0
+        self.waste = 0
+        self.n = 0
+        self.defaults = np.empty(0, dtype=np.float64)
+        self.s_all = -np.inf  # None = must be recomputed exactly
+        self.fwd_indptr = np.zeros(1, dtype=np.int64)
+        self.fwd_indices = np.empty(0, dtype=np.int32)
+        self.extra: dict[int, np.ndarray] = {}  # words ORed in by update
+        self.order = np.empty(0, dtype=np.int64)
+        self.valid = np.empty(0, dtype=np.uint8)
+        self.in_recent = np.empty(0, dtype=np.uint8)
+        self.recent: list[int] = []
+        self.acc = np.empty(0, dtype=np.float64)
+        self.mark = np.empty(0, dtype=np.uint8)
+        self.touched = np.empty(0, dtype=np.int32)
+        self.n_fallbacks = 0
+        self.lock = threading.Lock()
+
+    # ------------------------------------------------------------------ storage
+    @property
+    def nnz(self):
+        return int(self.count.sum())
+
+    def words_of(self, i):
+        w = self.fwd_indices[self.fwd_indptr[i]: self.fwd_indptr[i + 1]]
+        if i in self.extra:
+            w = np.concatenate([w, self.extra[i]])
+        return w
+
+    def _append_postings(self, words, places):
+        if words.size == 0:
+            return
+        srt = np.argsort(words, kind="stable")
+        w, p = words[srt], places[srt]
+        uniq, first, cnt = np.unique(w, return_index=True, return_counts=True)
+        need = self.count[uniq] + cnt
+        grow = need > self.cap[uniq]
+        if np.any(grow):
+            gq = uniq[grow]
+            new_cap = np.maximum(np.maximum(need[grow], 2 * self.cap[gq]), 4)
+            total = int(new_cap.sum())
+            self.pool = _grown(self.pool, self.pool_used + total)
+            new_start = self.pool_used + np.concatenate([[0], np.cumsum(new_cap)[:-1]])
+            for q, ns in zip(gq.tolist(), new_start.tolist()):
+                c = self.count[q]
+                if c:
+                    s = self.start[q]
+                    self.pool[ns: ns + c] = self.pool[s: s + c]
+            self.waste += int(self.cap[gq].sum())
+            self.start[gq] = new_start
+            self.cap[gq] = new_cap
+            self.pool_used += total
+        rank = np.arange(w.size) - np.repeat(first, cnt)
+        self.pool[self.start[w] + self.count[w] + rank] = p
+        self.count[uniq] += cnt
+        if self.waste > self.pool_used // 2:
+            self._compact()
+
+    def _compact(self):
+        cnt = self.count
+        new_cap = np.maximum(cnt + cnt // 4, 4)
+        new_start = np.concatenate([[0], np.cumsum(new_cap)[:-1]])
+        nnz = int(cnt.sum())
+        rank = np.arange(nnz) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+        pool = np.empty(int(new_cap.sum()), dtype=np.int32)
+        pool[np.repeat(new_start, cnt) + rank] = self.pool[np.repeat(self.start, cnt) + rank]
+        self.pool, self.start, self.cap = pool, new_start, new_cap
+        self.pool_used, self.waste = pool.size, 0
+
+    def _reserve_places(self, n_new):
+        need = self.n + n_new
+        self.defaults = _grown(self.defaults, need)
+        self.valid = _grown(self.valid, need, 0)
+        self.in_recent = _grown(self.in_recent, need, 0)
+        self.acc = _grown(self.acc, need)
+        self.mark = _grown(self.mark, need, 0)
+        self.touched = _grown(self.touched, need)
+
+    def add(self, Z):
+        """Add each row of Z (uint8, (n, V)) as a place; returns their ids."""
+        n = Z.shape[0]
+        rows, cols = np.nonzero(Z)
+        self._reserve_places(n)
+        base = self.n
+        ids = np.arange(base, base + n, dtype=np.int64)
+        self._append_postings(cols.astype(np.int64), (rows + base).astype(np.int32))
+        dflt = np.bincount(rows, weights=self.d1[cols], minlength=n) if n else np.zeros(0)
+        self.defaults[base: base + n] = dflt
+        indptr = np.concatenate([[0], np.cumsum(np.count_nonzero(Z, axis=1))]) \
+            + self.fwd_indptr[-1]
+        self.fwd_indptr = np.concatenate([self.fwd_indptr, indptr[1:]])
+        used = int(self.fwd_indptr[-2 - n + 1]) if n else 0
+        self.fwd_indices = _grown(self.fwd_indices, used + cols.size)
+        self.fwd_indices[used: used + cols.size] = cols
+        self.n += n
+        if n:
+            if self.s_all is not None:
+                self.s_all = float(np.logaddexp(self.s_all, logsumexp(dflt)))
+            self.valid[base: base + n] = 0
+            self.in_recent[base: base + n] = 1
+            self.recent.extend(range(base, base + n))
+            self._maybe_rebuild()
+        return ids
+
+    def update(self, i, zrow):
+        """OR the words of ``zrow`` into place i."""
+        new = np.setdiff1d(np.flatnonzero(zrow), self.words_of(i), assume_unique=True)
+        if new.size == 0:
+            return
+        self._append_postings(new.astype(np.int64), np.full(new.size, i, dtype=np.int32))
+        self.extra[i] = np.concatenate([self.extra.get(i, np.empty(0, np.int32)),
+                                        new.astype(np.int32)])
+        old = self.defaults[i]
+        self.defaults[i] = old + self.d1[new].sum()
+        if self.s_all is not None:
+            r = np.exp(old - self.s_all)
+            if r < 0.5:  # removing old from the running sum is then well conditioned
+                self.s_all = float(np.logaddexp(self.s_all + np.log1p(-r), self.defaults[i]))
+            else:
+                self.s_all = None
+        self.valid[i] = 0
+        if not self.in_recent[i]:
+            self.in_recent[i] = 1
+            self.recent.append(i)
+        self._maybe_rebuild()
+
+    def _maybe_rebuild(self, force=False):
+        if force or len(self.recent) > max(1024, self.n // 32):
+            d = self.defaults[: self.n]
+            self.order = np.argsort(-d, kind="stable")
+            self.valid[: self.n] = 1
+            self.in_recent[: self.n] = 0
+            self.recent = []
+            self.s_all = float(logsumexp(d)) if self.n else -np.inf
+
+    def log_sum_defaults(self):
+        if self.s_all is None:
+            self.s_all = float(logsumexp(self.defaults[: self.n])) if self.n else -np.inf
+        return self.s_all
+
+    # ------------------------------------------------------------------ queries
+    def query(self, zrow, *, k=None, norm=False):
+        """Touched places of one query (uint8 (V,)) and, optionally, top-k and normaliser.
+
+        Returns (ids int64, scores, visited, top (ids, scores) or None, lse or None).
+        """
+        words = np.flatnonzero(zrow)
+        with self.lock:
+            n_t, visited = _accumulate_jit(
+                words, zrow, self.kparent, self.start, self.count, self.pool,
+                self.child_indptr, self.child_indices, self.d2, self.d3, self.d4,
+                self.acc, self.mark, self.touched)
+            ids = self.touched[:n_t].astype(np.int64)
+            try:
+                scores = self.defaults[ids] + self.acc[ids]
+                top = self._top_k(ids, scores, k) if k is not None else None
+                lse = self._lse(ids, scores) if norm else None
+            finally:
+                self.mark[ids] = 0
+        return ids, scores, int(visited), top, lse
+
+    def _top_k(self, ids, scores, k):
+        k = min(k, self.n)
+        if k == 0:
+            return np.empty(0, np.int64), np.empty(0)
+        out = np.empty(k, dtype=np.int64)
+        m = _top_untouched_jit(self.order, self.valid, self.mark, k, out)
+        cand = [ids, out[:m]]
+        if self.recent:
+            rec = np.asarray(self.recent, dtype=np.int64)
+            rec = rec[self.mark[rec] == 0]
+            if rec.size > k:
+                rd = self.defaults[rec]
+                sel = np.lexsort((rec, -rd))[:k]
+                rec = rec[sel]
+            cand.append(rec)
+        cid = np.concatenate(cand)
+        csc = np.concatenate([scores, self.defaults[cand[1]]]
+                             + ([self.defaults[cand[2]]] if len(cand) > 2 else []))
+        sel = np.lexsort((cid, -csc))[:k]
+        return cid[sel], csc[sel]
+
+    def _lse(self, ids, scores):
+        if self.n == 0:
+            return -np.inf
+        s_all = self.log_sum_defaults()
+        if ids.size == self.n:
+            untouched = -np.inf
+        elif ids.size == 0:
+            untouched = s_all
+        else:
+            r = np.exp(logsumexp(self.defaults[ids]) - s_all)
+            if r <= _CANCEL_RATIO:
+                untouched = s_all + np.log1p(-r)
+            else:  # cancellation-prone: the touched places dominate the defaults
+                self.n_fallbacks += 1
+                untouched = logsumexp(self.defaults[: self.n][self.mark[: self.n] == 0])
+        if ids.size == 0:
+            return float(untouched)
+        return float(np.logaddexp(logsumexp(scores), untouched))
+
+    def dense(self, zrow):
+        ids, scores, _, _, _ = self.query(zrow)
+        out = self.defaults[: self.n].copy()
+        out[ids] = scores
+        return out
+
+
+class FabMap2:
+    """A FAB-MAP 2.0 map: binary place models in an appendable inverted index.
+
+    Parameters
+    ----------
+    tree : ChowLiuTree
+        A fitted tree over the V observation bits; its ``p_`` is the prior p(e_q = 1).
+    p_obs_given_exists : float or array-like of shape (V,), default=0.39
+        Detector model p(z_q = 1 | e_q = 1).
+    p_obs_given_absent : float or array-like of shape (V,), default=0.005
+        Detector model p(z_q = 1 | e_q = 0); 0 allowed (openFABMAP's sample setting).
+    model : {"chow_liu", "naive_bayes"}, default="chow_liu"
+    new_place : {"mean_field", "sampled", None}, default="mean_field"
+        New-place term with the same baseline as the places: the prior as a place model
+        (O(V) per query, a fabplace extension), the mean over training samples scored through
+        a second inverted index (openFABMAP's method; :meth:`add_training`), or none (-inf).
+    n_samples : int, default=3000
+        Training observations drawn without replacement for ``"sampled"`` (all if fewer).
+    smoothing : float in [0, 1], default=0.99
+        openFABMAP's ``sFactor``.
+    random_state : int, RandomState or None, default=None
+        Seeds the draw of training samples.
+
+    Attributes
+    ----------
+    n_places, n_words : int
+    deltas_ : ndarray of float64, shape (V, 4)
+        d1..d4 per word (section 12).
+    defaults_ : ndarray of float64, shape (n_places,)
+        default_i = sum of d1 over the words of place i (the score of a query with no word).
+    place_frames_ : list of list of int
+    training_indices_ : ndarray of int64
+    postings_nbytes : int
+        Bytes allocated for the postings pool (``postings_nnz * 4`` of them used).
+    last_query_stats_ : dict
+        ``postings_visited`` and ``places_touched`` of the last index query.
+
+    Notes
+    -----
+    Relative scores: ``scores(Z) + baseline(Z)[:, None]`` is the FAB-MAP 1.0 log-likelihood of
+    the binary place models (exactly ``FabMap.log_likelihood`` for one-image places). Dense
+    outputs (:meth:`scores`, :meth:`compare`, :meth:`localize`) are O(n_places) by nature;
+    :meth:`top_k` and :meth:`log_normaliser` cost O(postings visited + k). Queries on one map
+    are serialised by a lock (they share scratch buffers).
+    """
+
+    def __init__(self, tree, *, p_obs_given_exists=0.39, p_obs_given_absent=0.005,
+                 model="chow_liu", new_place="mean_field", n_samples=3000, smoothing=0.99,
+                 random_state=None):
+        if not isinstance(tree, ChowLiuTree):
+            raise TypeError(f"tree must be a fitted ChowLiuTree, got {type(tree).__name__}")
+        if not hasattr(tree, "parent_"):
+            raise NotFittedError("FabMap2 needs a fitted ChowLiuTree: call tree.fit(X) first")
+        if model not in _MODELS:
+            raise ValueError(f"model must be one of {_MODELS}, got {model!r}")
+        if new_place not in _NEW_PLACE:
+            raise ValueError(f"new_place must be one of {_NEW_PLACE}, got {new_place!r}")
+        if isinstance(n_samples, bool) or not isinstance(n_samples, numbers.Integral) or n_samples < 1:
+            raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+        if isinstance(smoothing, bool) or not isinstance(smoothing, numbers.Real) \
+                or not np.isfinite(smoothing) or not 0.0 <= smoothing <= 1.0:
+            raise ValueError(f"smoothing must be a float in [0, 1], got {smoothing!r}")
+        self.tree = tree
+        self.p_obs_given_exists = p_obs_given_exists
+        self.p_obs_given_absent = p_obs_given_absent
+        self.model = model
+        self.new_place = new_place
+        self.n_samples = int(n_samples)
+        self.smoothing = float(smoothing)
+        self.random_state = random_state
+
+        V = tree.n_words_
+        arrays = {k: np.array(v, copy=True) for k, v in tree._arrays().items()}
+        self._pzge = _detector_array(p_obs_given_exists, "p_obs_given_exists", V)
+        self._pzgne = _detector_array(p_obs_given_absent, "p_obs_given_absent", V)
+        par = arrays["parent"]
+        self._prior = np.ascontiguousarray(arrays["p"], dtype=np.float64)
+        tables = _term_tables(par, self._prior, arrays["p_given_parent_present"],
+                              arrays["p_given_parent_absent"], self._pzge, self._pzgne, model)
+        L = _log_terms(tables, self._prior, self._pzge, self._pzgne)
+        if not np.all(np.isfinite(L)):
+            q = int(np.flatnonzero(~np.all(np.isfinite(L.reshape(V, -1)), axis=1))[0])
+            raise ValueError(
+                f"FAB-MAP 2.0 needs finite log-terms, but log p(z | z_parent, Lz) is -inf for "
+                f"word {q}: use detector probabilities strictly inside (0, 1) for "
+                "p_obs_given_exists (p_obs_given_absent may be 0)")
+        d1 = L[:, 0, 0, 1] - L[:, 0, 0, 0]
+        d2 = L[:, 0, 1, 1] - L[:, 0, 1, 0] - d1
+        d3 = L[:, 1, 0, 1] - L[:, 1, 0, 0] - d1
+        d4 = L[:, 1, 1, 1] - L[:, 1, 1, 0] - d1
+        self._deltas = np.ascontiguousarray(np.stack([d1, d2, d3, d4], axis=1))
+        self._L0 = np.ascontiguousarray(L[..., 0])  # baseline terms, [q, a, b]
+        pi_mf = self._prior[:, None, None]
+        with np.errstate(divide="ignore"):
+            Lmf = np.log(tables[..., 0] * (1.0 - pi_mf) + tables[..., 1] * pi_mf)
+        self._Lmf_rel = np.ascontiguousarray(Lmf - self._L0)
+        self._kparent = np.ascontiguousarray(np.where(par >= 0, par, np.arange(V)), dtype=np.int64)
+        # children CSR; naive Bayes ignores the parent (d2 = 0 exactly), so no children there
+        if model == "chow_liu":
+            child = np.flatnonzero(par >= 0)
+            child = child[np.argsort(par[child], kind="stable")]
+            ccount = np.bincount(par[par >= 0], minlength=V)
+        else:
+            child = np.empty(0, dtype=np.int64)
+            ccount = np.zeros(V, dtype=np.int64)
+        self._child_indptr = np.concatenate([[0], np.cumsum(ccount)]).astype(np.int64)
+        self._child_indices = child.astype(np.int64)
+        self._n_words = V
+        self._index = self._new_index()
+        self._train_index = None
+        self._training_indices = None
+        self._frames: list[list[int]] = []
+        self._n_frames = 0
+        self.last_query_stats_ = {"postings_visited": 0, "places_touched": 0}
+
+    def _new_index(self):
+        d = self._deltas
+        return _InvertedIndex(self._n_words, np.ascontiguousarray(d[:, 0]),
+                              np.ascontiguousarray(d[:, 1]), np.ascontiguousarray(d[:, 2]),
+                              np.ascontiguousarray(d[:, 3]), self._kparent,
+                              self._child_indptr, self._child_indices)
+
+    # ------------------------------------------------------------------ properties
+    @property
+    def n_places(self) -> int:
+        """Number of places in the map."""
+        return self._index.n
+
+    @property
+    def n_words(self) -> int:
+        """Number of observation bits V."""
+        return self._n_words
+
+    @property
+    def deltas_(self) -> np.ndarray:
+        """Per-word d1..d4, shape (V, 4) (a copy)."""
+        return self._deltas.copy()
+
+    @property
+    def defaults_(self) -> np.ndarray:
+        """default_i, shape (n_places,) (a copy)."""
+        return self._index.defaults[: self._index.n].copy()
+
+    @property
+    def place_frames_(self) -> list[list[int]]:
+        """Frame ids of each place's observations (a copy)."""
+        return [list(f) for f in self._frames]
+
+    @property
+    def training_indices_(self) -> np.ndarray:
+        """Rows of the :meth:`add_training` input used as samples (sorted)."""
+        if self._training_indices is None:
+            raise NotFittedError("no training samples: call add_training(X) first")
+        return self._training_indices.copy()
+
+    @property
+    def postings_nnz(self) -> int:
+        """Number of (word, place) postings."""
+        return self._index.nnz
+
+    @property
+    def postings_nbytes(self) -> int:
+        """Bytes allocated for the postings (pool and per-word segment tables)."""
+        ix = self._index
+        return int(ix.pool.nbytes + ix.start.nbytes + ix.cap.nbytes + ix.count.nbytes)
+
+    def place_words(self, place) -> np.ndarray:
+        """Words with Lz = 1 in place ``place``, sorted, int64."""
+        place = self._check_place(place)
+        return np.sort(self._index.words_of(place)).astype(np.int64)
+
+    def location_models_binary(self) -> np.ndarray:
+        """Dense Lz matrix, uint8 of shape (n_places, V) (for inspection and tests)."""
+        out = np.zeros((self.n_places, self._n_words), dtype=np.uint8)
+        for i in range(self.n_places):
+            out[i, self._index.words_of(i)] = 1
+        return out
+
+    def __repr__(self) -> str:
+        return (f"FabMap2(n_words={self._n_words}, n_places={self.n_places}, "
+                f"model={self.model!r}, new_place={self.new_place!r})")
+
+    # ------------------------------------------------------------------ helpers
+    def _obs(self, Z, name="Z"):
+        return _check_binary(Z, name=name, allow_1d=True, n_words=self._n_words)
+
+    def _one_obs(self, z, name="z"):
+        Z = self._obs(z, name)
+        if Z.shape[0] != 1:
+            raise ValueError(f"{name} must be one observation of shape ({self._n_words},), got "
+                             f"{Z.shape[0]} rows")
+        return Z
+
+    def _check_place(self, place):
+        if isinstance(place, bool) or not isinstance(place, numbers.Integral) \
+                or not 0 <= place < self.n_places:
+            raise ValueError(f"place must be an integer in [0, {self.n_places}), got {place!r}")
+        return int(place)
+
+    def _terms(self, Z, table):
+        q = np.arange(self._n_words)
+        return table[q[None, :], Z, Z[:, self._kparent]].sum(axis=1)
+
+    # ------------------------------------------------------------------ building
+    def add(self, Z, *, frame_ids=None) -> np.ndarray:
+        """Add each observation as a new place (Lz = the observation).
+
+        Parameters
+        ----------
+        Z : array-like of {0, 1} or sparse, shape (n, V) or (V,)
+        frame_ids : sequence of int, length n, optional
+            Default = running count of observations added.
+
+        Returns
+        -------
+        ndarray of int64, shape (n,)
+            Indices of the new places.
+        """
+        Z = self._obs(Z)
+        n = Z.shape[0]
+        if frame_ids is None:
+            ids = list(range(self._n_frames, self._n_frames + n))
+        else:
+            ids = [int(f) for f in np.asarray(frame_ids, dtype=np.int64).ravel()]
+            if len(ids) != n:
+                raise ValueError(f"frame_ids has {len(ids)} entries for {n} observations")
+        if self.n_places + n > np.iinfo(np.int32).max:
+            raise ValueError("FabMap2 holds at most 2**31 - 1 places (int32 postings)")
+        new = self._index.add(Z)
+        self._frames.extend([f] for f in ids)
+        self._n_frames += n
+        return new
+
+    def update_place(self, place, z, *, frame_id=None) -> None:
+        """OR another observation into place ``place`` (its words gain Lz = 1).
+
+        Parameters
+        ----------
+        place : int
+        z : array-like of {0, 1}, shape (V,) or (1, V)
+        frame_id : int, optional
+        """
+        place = self._check_place(place)
+        Z = self._one_obs(z)
+        self._index.update(place, Z[0])
+        self._frames[place].append(self._n_frames if frame_id is None else int(frame_id))
+        self._n_frames += 1
+
+    def add_training(self, X) -> "FabMap2":
+        """Training observations of the sampled new place, scored through their own index.
+
+        ``n_samples`` rows are drawn without replacement (seeded by ``random_state``), or all
+        rows if fewer. Replaces earlier samples.
+
+        Parameters
+        ----------
+        X : array-like of {0, 1} or sparse, shape (N, V), N >= 1
+
+        Returns
+        -------
+        self
+        """
+        X = self._obs(X, "X")
+        n = X.shape[0]
+        if n == 0:
+            raise ValueError("add_training needs at least one training observation")
+        if n > self.n_samples:
+            rng = check_random_state(self.random_state)
+            idx = np.sort(rng.choice(n, size=self.n_samples, replace=False)).astype(np.int64)
+        else:
+            idx = np.arange(n, dtype=np.int64)
+        index = self._new_index()
+        index.add(np.ascontiguousarray(X[idx]))
+        index._maybe_rebuild(force=True)
+        self._train_index = index
+        self._training_indices = idx
+        return self
+
+    # ------------------------------------------------------------------ scoring
+    def baseline(self, Z) -> np.ndarray:
+        """The per-query constant: log p(Z | a place that saw nothing), shape (n_query,).
+
+        ``scores(Z) + baseline(Z)[:, None]`` is the FAB-MAP 1.0 log-likelihood.
+        """
+        return self._terms(self._obs(Z), self._L0)
+
+    def scores(self, Z) -> np.ndarray:
+        """Relative scores of every place, shape (n_query, n_places)."""
+        Z = self._obs(Z)
+        out = np.empty((Z.shape[0], self.n_places))
+        for k in range(Z.shape[0]):
+            out[k] = self._index.dense(Z[k])
+        return out
+
+    def _new_place(self, Z):
+        nq = Z.shape[0]
+        if self.new_place is None:
+            return np.full(nq, -np.inf)
+        if self.new_place == "mean_field":
+            return self._terms(Z, self._Lmf_rel)
+        if self._train_index is None:
+            raise NotFittedError("new_place='sampled' needs training observations: call "
+                                 "add_training(X) before comparing")
+        ix = self._train_index
+        return np.array([ix.query(Z[k], norm=True)[4] for k in range(nq)]) - np.log(ix.n)
+
+    def new_place_score(self, Z) -> np.ndarray:
+        """Relative log-likelihood of the new place (same baseline), shape (n_query,)."""
+        return self._new_place(self._obs(Z))
+
+    def compare(self, Z) -> np.ndarray:
+        """Relative scores of the new place and every place; never changes the map.
+
+        Returns
+        -------
+        ndarray of float64, shape (n_query, 1 + n_places)
+            Column 0 = new place, column j + 1 = place j.
+        """
+        Z = self._obs(Z)
+        out = np.empty((Z.shape[0], 1 + self.n_places))
+        out[:, 0] = self._new_place(Z)
+        for k in range(Z.shape[0]):
+            out[k, 1:] = self._index.dense(Z[k])
+        return out
+
+    def log_normaliser(self, Z, *, include_new=True) -> np.ndarray:
+        """logsumexp of the relative scores over all places (and the new place), uniform prior.
+
+        Costs O(postings visited), not O(n_places): untouched places enter through the
+        incrementally maintained logsumexp of the defaults.
+
+        Returns
+        -------
+        ndarray of float64, shape (n_query,)
+        """
+        Z = self._obs(Z)
+        out = np.empty(Z.shape[0])
+        for k in range(Z.shape[0]):
+            _, _, visited, _, lse = self._index.query(Z[k], norm=True)
+            out[k] = lse
+        if include_new:
+            out = np.logaddexp(out, self._new_place(Z))
+        return out
+
+    def top_k(self, z, k):
+        """The ``k`` best places for one query, best first (ties: lower index first).
+
+        Parameters
+        ----------
+        z : array-like of {0, 1}, shape (V,) or (1, V)
+        k : int >= 0
+
+        Returns
+        -------
+        places : ndarray of int64, shape (min(k, n_places),)
+        scores : ndarray of float64, same shape
+            Relative scores (as in :meth:`scores`).
+        """
+        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
+            raise ValueError(f"k must be an integer >= 0, got {k!r}")
+        Z = self._one_obs(z)
+        ids, _, visited, top, _ = self._index.query(Z[0], k=int(k))
+        self.last_query_stats_ = {"postings_visited": visited, "places_touched": int(ids.size)}
+        return top
+
+    def query_stats(self, z) -> dict:
+        """Cost of one index query: postings visited and places touched."""
+        Z = self._one_obs(z)
+        ids, _, visited, _, _ = self._index.query(Z[0])
+        self.last_query_stats_ = {"postings_visited": visited, "places_touched": int(ids.size)}
+        return dict(self.last_query_stats_)
+
+    def localize(self, z, *, add=False, frame_id=None, log_prior=None) -> PlaceMatch:
+        """Posterior over {new place, places} for one query (as :meth:`FabMap.localize`).
+
+        ``PlaceMatch.log_likelihood`` holds relative scores; posteriors are unaffected.
+        """
+        Z = self._one_obs(z)
+        n_hyp = 1 + self.n_places
+        if self.new_place is None and self.n_places == 0:
+            raise ValueError("nothing to localize against: the map has no places and "
+                             "new_place=None")
+        if log_prior is not None:
+            lp = np.asarray(log_prior, dtype=np.float64)
+            if lp.shape != (n_hyp,):
+                raise ValueError(f"log_prior must have shape ({n_hyp},) = 1 + n_places, got "
+                                 f"{lp.shape}")
+        elif self.new_place is None:
+            lp = np.zeros(n_hyp)
+        else:
+            lp = None
+        if self.new_place is None:
+            lp = lp.copy()
+            lp[0] = -np.inf
+        ll = self.compare(Z)[0]
+        match = PlaceMatch(log_likelihood=ll, log_posterior=log_posterior(ll, lp),
+                           posterior=posterior(ll, lp, smoothing=self.smoothing))
+        if add:
+            self.add(Z, frame_ids=None if frame_id is None else [frame_id])
+        return match
