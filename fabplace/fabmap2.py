@@ -34,6 +34,16 @@ __all__ = ["FabMap2"]
 _CANCEL_RATIO = 1.0 - 1e-3
 
 
+def _lse(x):
+    """logsumexp of a 1-D array (no scipy call overhead on the query path)."""
+    if x.size == 0:
+        return -np.inf
+    m = x.max()
+    if not np.isfinite(m):
+        return float(m)
+    return float(m + np.log(np.exp(x - m).sum()))
+
+
 def _grown(arr, need, fill=None):
     """``arr`` with capacity >= need (geometric growth, used prefix copied)."""
     if need <= arr.shape[0]:
@@ -165,10 +175,9 @@ class _InvertedIndex:
         self._append_postings(cols.astype(np.int64), (rows + base).astype(np.int32))
         dflt = np.bincount(rows, weights=self.d1[cols], minlength=n) if n else np.zeros(0)
         self.defaults[base: base + n] = dflt
-        indptr = np.concatenate([[0], np.cumsum(np.count_nonzero(Z, axis=1))]) \
-            + self.fwd_indptr[-1]
-        self.fwd_indptr = np.concatenate([self.fwd_indptr, indptr[1:]])
-        used = int(self.fwd_indptr[-2 - n + 1]) if n else 0
+        used = int(self.fwd_indptr[base])
+        self.fwd_indptr = _grown(self.fwd_indptr, base + n + 1)
+        self.fwd_indptr[base + 1: base + n + 1] = used + np.cumsum(np.count_nonzero(Z, axis=1))
         self.fwd_indices = _grown(self.fwd_indices, used + cols.size)
         self.fwd_indices[used: used + cols.size] = cols
         self.n += n
@@ -242,6 +251,9 @@ class _InvertedIndex:
         k = min(k, self.n)
         if k == 0:
             return np.empty(0, np.int64), np.empty(0)
+        if ids.size > k:  # keep the k best touched (and ties) before the exact sort
+            keep = scores >= np.partition(scores, ids.size - k)[ids.size - k]
+            ids, scores = ids[keep], scores[keep]
         out = np.empty(k, dtype=np.int64)
         m = _top_untouched_jit(self.order, self.valid, self.mark, k, out)
         cand = [ids, out[:m]]
@@ -268,15 +280,15 @@ class _InvertedIndex:
         elif ids.size == 0:
             untouched = s_all
         else:
-            r = np.exp(logsumexp(self.defaults[ids]) - s_all)
+            r = np.exp(_lse(self.defaults[ids]) - s_all)
             if r <= _CANCEL_RATIO:
                 untouched = s_all + np.log1p(-r)
             else:  # cancellation-prone: the touched places dominate the defaults
                 self.n_fallbacks += 1
-                untouched = logsumexp(self.defaults[: self.n][self.mark[: self.n] == 0])
+                untouched = _lse(self.defaults[: self.n][self.mark[: self.n] == 0])
         if ids.size == 0:
             return float(untouched)
-        return float(np.logaddexp(logsumexp(scores), untouched))
+        return float(np.logaddexp(_lse(scores), untouched))
 
     def dense(self, zrow):
         ids, scores, _, _, _ = self.query(zrow)
@@ -450,6 +462,10 @@ class FabMap2:
         """Bytes allocated for the postings (pool and per-word segment tables)."""
         ix = self._index
         return int(ix.pool.nbytes + ix.start.nbytes + ix.cap.nbytes + ix.count.nbytes)
+
+    def compact(self) -> None:
+        """Repack the postings (slack of 25% per word, abandoned segments freed)."""
+        self._index._compact()
 
     def place_words(self, place) -> np.ndarray:
         """Words with Lz = 1 in place ``place``, sorted, int64."""
@@ -649,6 +665,24 @@ class FabMap2:
         ids, _, visited, top, _ = self._index.query(Z[0], k=int(k))
         self.last_query_stats_ = {"postings_visited": visited, "places_touched": int(ids.size)}
         return top
+
+    def search(self, z, k):
+        """:meth:`top_k` and :meth:`log_normaliser` of one query from a single index pass.
+
+        Returns
+        -------
+        places : ndarray of int64, shape (min(k, n_places),)
+        scores : ndarray of float64, same shape
+        log_normaliser : float
+            logsumexp over the new place and all places, so ``exp(scores - log_normaliser)``
+            is the (unsmoothed) posterior of each returned place under a uniform prior.
+        """
+        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
+            raise ValueError(f"k must be an integer >= 0, got {k!r}")
+        Z = self._one_obs(z)
+        ids, _, visited, top, lse = self._index.query(Z[0], k=int(k), norm=True)
+        self.last_query_stats_ = {"postings_visited": visited, "places_touched": int(ids.size)}
+        return top[0], top[1], float(np.logaddexp(lse, self._new_place(Z)[0]))
 
     def query_stats(self, z) -> dict:
         """Cost of one index query: postings visited and places touched."""

@@ -1,0 +1,120 @@
+"""FAB-MAP 2.0 (inverted index) query time and memory against exact FAB-MAP 1.0.
+
+Synthetic places with realistic word statistics: word popularity follows a Zipf-like law
+(p_q proportional to 1 / (rank + 10)), scaled so a place observes ~3% of the V words; queries
+are revisits (a place's words, each kept with prob. 0.6, plus 0.3% false positives).
+Prints a table (median over queries) and optionally writes JSON:
+
+    python benchmarks/bench_fabmap2.py [--json out.json] [--queries 50] [--million] [--quick]
+
+Timed per query (one thread for FabMap, which would otherwise use prange):
+- ``fabmap2_topk``: ``FabMap2.search(z, 10)``: top 10 + normaliser, one index pass (sublinear),
+- ``fabmap2_dense``: ``FabMap2.compare(z)`` (dense (1 + n_places) output, O(n_places)),
+- ``fabmap1``: ``FabMap.compare(z)`` with the exact numba kernel (up to 10k places).
+"""
+import argparse
+import json
+import platform
+import statistics
+import time
+
+import numba
+import numpy as np
+
+from fabplace.chow_liu import ChowLiuTree
+from fabplace.fabmap import FabMap
+from fabplace.fabmap2 import FabMap2
+
+DENSITY = 0.03
+
+
+def popularity(V):
+    w = 1.0 / (np.arange(V) + 10.0)
+    return np.minimum(w * DENSITY * V / w.sum(), 0.9)
+
+
+def synthetic_tree(V, p, rng):
+    parent = np.full(V, -1, dtype=np.int64)
+    parent[1:] = rng.integers(0, np.arange(1, V))  # random tree, parents before children
+    c1 = np.clip(p + rng.uniform(0.0, 0.3, V), 0.01, 0.99)
+    c0 = np.clip(p * rng.uniform(0.3, 1.0, V), 0.01, 0.99)
+    c1[0] = c0[0] = p[0]
+    return ChowLiuTree.from_arrays(parent, p, c1, c0)
+
+
+def places(n, p, rng):
+    return (rng.random((n, p.size)) < p).astype(np.uint8)
+
+
+def median_ms(fn, Q):
+    fn(Q[0])  # warm-up (JIT)
+    out = []
+    for z in Q:
+        t0 = time.perf_counter()
+        fn(z)
+        out.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(out)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--json")
+    ap.add_argument("--queries", type=int, default=50)
+    ap.add_argument("--million", action="store_true", help="also 1M places (V=1000 and 10000)")
+    ap.add_argument("--quick", action="store_true", help="1k and 10k places only")
+    args = ap.parse_args()
+    numba.set_num_threads(1)
+    sizes = [1000, 10000] if args.quick else [1000, 10000, 100000]
+    if args.million:
+        sizes.append(1000000)
+    rows = []
+    for V in (1000, 10000):
+        rng = np.random.default_rng(V)
+        p = popularity(V)
+        tree = synthetic_tree(V, p, rng)
+        f2 = FabMap2(tree, p_obs_given_absent=0.005, new_place="mean_field")
+        f1 = FabMap(tree, p_obs_given_absent=0.005, new_place="mean_field")
+        for n in sizes:
+            t0 = time.perf_counter()
+            while f2.n_places < n:
+                P = places(min(5000, n - f2.n_places), p, rng)
+                f2.add(P)
+                if n <= 10000:
+                    f1.add(P)
+            build = time.perf_counter() - t0
+            src = [int(i) for i in rng.integers(0, n, args.queries)]
+            Q = np.zeros((args.queries, V), dtype=np.uint8)
+            for k, i in enumerate(src):
+                Q[k, f2.place_words(i)] = rng.random(f2.place_words(i).size) < 0.6
+            Q |= (rng.random(Q.shape) < 0.003).astype(np.uint8)
+            visited = [f2.query_stats(z)["postings_visited"] for z in Q]
+            hits = sum(int(f2.top_k(z, 1)[0][0] == i) for z, i in zip(Q, src))
+            row = {
+                "V": V, "n_places": n, "build_s": build,
+                "positive_words_per_query": float(Q.sum(1).mean()),
+                "postings_visited_per_query": float(np.mean(visited)),
+                "postings_bytes_per_place": f2.postings_nbytes / n,
+                "postings_used_bytes_per_place": 4 * f2.postings_nnz / n,
+                "top1_is_source_place": hits / len(src),
+                "fabmap2_topk_ms": median_ms(lambda z: f2.search(z, 10), Q),
+                "fabmap2_dense_ms": median_ms(f2.compare, Q),
+                "fabmap1_ms": median_ms(f1.compare, Q) if f1.n_places == n else None,
+                "fabmap1_bytes_per_place": 8 * V if f1.n_places == n else None,
+            }
+            rows.append(row)
+            f1r = f"{row['fabmap1_ms']:9.3f}" if row["fabmap1_ms"] is not None else "        -"
+            print(f"V={V:6d} n={n:8d}  fabmap2 top-k+norm {row['fabmap2_topk_ms']:8.3f} ms  "
+                  f"dense {row['fabmap2_dense_ms']:8.3f} ms  fabmap1 {f1r} ms  "
+                  f"visited {row['postings_visited_per_query']:10.0f}  "
+                  f"postings {row['postings_bytes_per_place']:6.1f} B/place  "
+                  f"top1 {row['top1_is_source_place']:.2f}", flush=True)
+        del f1, f2
+    if args.json:
+        meta = {"python": platform.python_version(), "machine": platform.machine(),
+                "numba_threads": 1, "queries": args.queries}
+        with open(args.json, "w") as fh:
+            json.dump({"meta": meta, "rows": rows}, fh, indent=1)
+
+
+if __name__ == "__main__":
+    main()
