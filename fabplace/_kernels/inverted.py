@@ -6,7 +6,6 @@ tree children of those words, accumulating per-place corrections into a scratch 
 the caller resets afterwards (only the touched entries, so a query costs O(postings visited)
 and not O(n_places)).
 """
-import numpy as np
 
 from . import jit
 
