@@ -8,6 +8,9 @@ from typing import Any, Mapping
 #: Default configuration of ``fabplace evaluate`` / ``run`` / ``demo``.
 DEFAULT_CONFIG: dict[str, Any] = {
     "fabmap": {
+        # "fabmap1": exact FAB-MAP 1.0 kernel; "fabmap2": inverted index (same posteriors
+        # for one-image places, binary location models)
+        "variant": "fabmap1",
         "model": "chow_liu",
         "new_place": "mean_field",
         "p_obs_given_exists": 0.39,

@@ -108,3 +108,20 @@ def test_train_command_with_a_global_preset(tmp_path, capsys):
 
     models = load_models(out, "c")
     assert models.encoder.preset == "colour" and models.training_observations.shape[0] == 12
+
+
+def test_fabmap2_variant_gives_the_same_evaluation(tmp_path):
+    # one image per place: FAB-MAP 2.0's posteriors equal FAB-MAP 1.0's, so every figure matches
+    out1, out2 = tmp_path / "v1", tmp_path / "v2"
+    common = ["--window", "10", "--no-plots", "-q"]
+    assert main(["evaluate", str(DEMO), "--out", str(out1)] + common) == 0
+    assert main(["evaluate", str(DEMO), "--out", str(out2), "--set", "fabmap.variant=fabmap2"] + common) == 0
+    m1 = json.loads((out1 / "metrics.json").read_text())
+    m2 = json.loads((out2 / "metrics.json").read_text())
+    assert m2["config"]["fabmap"]["variant"] == "fabmap2"
+    for key in ("recall_at_100_precision", "average_precision", "accuracy", "n_accepted"):
+        assert m1[key] == pytest.approx(m2[key], abs=1e-9), key
+    d1 = (out1 / "detections.csv").read_text().splitlines()
+    d2 = (out2 / "detections.csv").read_text().splitlines()
+    best = lambda lines: [ln.split(",")[2] for ln in lines]  # best_frame column
+    assert best(d1) == best(d2)

@@ -24,8 +24,8 @@ from .metrics import (
 logger = logging.getLogger(__name__)
 
 
-def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = None) -> FabMap:
-    """Make an empty :class:`FabMap` from the ``fabmap`` section of a configuration.
+def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = None):
+    """Make an empty :class:`FabMap` (or ``FabMap2``) from the ``fabmap`` section of a configuration.
 
     Parameters
     ----------
@@ -36,7 +36,14 @@ def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = 
         Needed by the sampled new-place model; must not contain the map's frames.
     """
     f = config["fabmap"]
-    fm = FabMap(
+    variant = f.get("variant", "fabmap1")
+    if variant == "fabmap1":
+        cls = FabMap
+    elif variant == "fabmap2":
+        from ..fabmap2 import FabMap2 as cls
+    else:
+        raise ValueError(f"fabmap.variant must be 'fabmap1' or 'fabmap2', got {variant!r}")
+    fm = cls(
         tree,
         p_obs_given_exists=f["p_obs_given_exists"],
         p_obs_given_absent=f["p_obs_given_absent"],
