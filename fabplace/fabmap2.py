@@ -13,7 +13,9 @@ from __future__ import annotations
 
 import logging
 import numbers
+import os
 import threading
+from pathlib import Path
 
 import numpy as np
 from scipy.special import logsumexp
@@ -21,7 +23,8 @@ from sklearn.utils import check_random_state
 
 from ._kernels.inverted import _accumulate_jit, _top_untouched_jit
 from .chow_liu import ChowLiuTree, _check_binary
-from .exceptions import NotFittedError
+from .exceptions import FormatError, NotFittedError
+from .io import load_npz, save_npz
 from .fabmap import _MODELS, _NEW_PLACE, _detector_array, _term_tables, _updated_models
 from .posterior import PlaceMatch, log_posterior, posterior
 
@@ -32,6 +35,9 @@ __all__ = ["FabMap2"]
 # untouched mass = S_all * (1 - r), r = touched defaults / all defaults; above this r the
 # subtraction loses too many digits and the untouched defaults are summed explicitly
 _CANCEL_RATIO = 1.0 - 1e-3
+
+FORMAT_VERSION = 1
+_KIND = "fabmap2_map"
 
 
 def _lse(x):
@@ -719,3 +725,172 @@ class FabMap2:
         if add:
             self.add(Z, frame_ids=None if frame_id is None else [frame_id])
         return match
+
+    # ------------------------------------------------------------------ persistence
+    def save(self, path: str | os.PathLike) -> Path:
+        """Save the map (.npz, kind "fabmap2_map", format version 1) atomically.
+
+        Stored: the tree arrays, the places' binary models and frame ids as CSR (not the
+        postings pool), the sampled training rows (CSR) if any, the exact place defaults and
+        normaliser state (so loaded scores are bit-identical even after :meth:`update_place`),
+        and all constructor parameters in the header.
+
+        Parameters
+        ----------
+        path : path-like
+            Destination; ``.npz`` is appended if missing.
+
+        Returns
+        -------
+        Path
+            The path written.
+        """
+        ix = self._index
+        n = ix.n
+        with ix.lock:  # a consistent snapshot if another thread queries or adds
+            rows = [np.sort(ix.words_of(i)).astype(np.int32) for i in range(n)]
+            defaults = ix.defaults[:n].copy()
+            s_all = np.nan if ix.s_all is None else float(ix.s_all)
+        arrays = {f"tree_{k}": np.asarray(v) for k, v in self.tree._arrays().items()}
+        arrays.update(_csr_arrays("places", rows))
+        arrays.update(_csr_arrays("frames", [np.asarray(f, dtype=np.int64) for f in self._frames],
+                                  dtype=np.int64))
+        arrays["defaults"] = defaults
+        arrays["log_sum_defaults"] = np.asarray(s_all, dtype=np.float64)
+        arrays["p_obs_given_exists"] = np.asarray(self.p_obs_given_exists, dtype=np.float64)
+        arrays["p_obs_given_absent"] = np.asarray(self.p_obs_given_absent, dtype=np.float64)
+        if self._train_index is not None:
+            tix = self._train_index
+            arrays.update(_csr_arrays("training_rows", [tix.words_of(i).astype(np.int32)
+                                                   for i in range(tix.n)]))
+            arrays["training_indices"] = self._training_indices
+        rs = self.random_state
+        if rs is not None and not (isinstance(rs, numbers.Integral) and not isinstance(rs, bool)):
+            logger.warning("random_state %r cannot be saved; storing None", rs)
+            rs = None
+        params = {
+            "model": self.model, "new_place": self.new_place, "n_samples": self.n_samples,
+            "smoothing": self.smoothing, "random_state": None if rs is None else int(rs),
+            "n_frames": self._n_frames, "n_words": self._n_words, "n_places": n,
+            "tree": self.tree._header_params(),
+        }
+        return save_npz(path, _KIND, arrays, format_version=FORMAT_VERSION, params=params)
+
+    @classmethod
+    def load(cls, path: str | os.PathLike) -> "FabMap2":
+        """Load a map written by :meth:`save`; the index is rebuilt compact.
+
+        Scores (:meth:`compare`, :meth:`top_k`, :meth:`search`, new-place term) are
+        bit-identical to those of the saved map.
+
+        Parameters
+        ----------
+        path : path-like
+
+        Returns
+        -------
+        FabMap2
+
+        Raises
+        ------
+        FormatError
+            Missing, truncated, wrong-kind, future-version or inconsistent file.
+        """
+        arrays, header = load_npz(
+            path, _KIND, max_version=FORMAT_VERSION,
+            required=("tree_parent", "tree_p", "tree_p_given_parent_present",
+                      "tree_p_given_parent_absent", "tree_order", "tree_edge_mi",
+                      "places_indptr", "places_indices", "frames_indptr", "frames_indices",
+                      "defaults", "log_sum_defaults", "p_obs_given_exists",
+                      "p_obs_given_absent"))
+        params = header["params"]
+        tree = ChowLiuTree._from_saved(arrays, params.get("tree", {}), path, prefix="tree_")
+        try:
+            def det(name):
+                a = arrays[name]
+                return float(a) if a.ndim == 0 else a
+
+            fm = cls(tree, p_obs_given_exists=det("p_obs_given_exists"),
+                     p_obs_given_absent=det("p_obs_given_absent"), model=params["model"],
+                     new_place=params["new_place"], n_samples=params["n_samples"],
+                     smoothing=params["smoothing"], random_state=params.get("random_state"))
+            V = fm._n_words
+            if "n_words" in params and params["n_words"] != V:
+                raise ValueError(f"header says {params['n_words']} words, the tree has {V}")
+            Lz = _csr_dense("places", arrays, V)
+            n = Lz.shape[0]
+            if "n_places" in params and params["n_places"] != n:
+                raise ValueError(f"header says {params['n_places']} places, the file holds {n}")
+            f_indptr, f_indices = _csr_parts("frames", arrays)
+            if f_indptr.size != n + 1:
+                raise ValueError(f"frames_indptr has {f_indptr.size} entries, expected "
+                                 f"n_places + 1 = {n + 1}")
+            defaults = np.asarray(arrays["defaults"], dtype=np.float64)
+            if defaults.shape != (n,) or not np.all(np.isfinite(defaults)):
+                raise ValueError(f"defaults must be {n} finite floats, got shape {defaults.shape}")
+            s_all = np.asarray(arrays["log_sum_defaults"], dtype=np.float64)
+            if s_all.shape != () or s_all == np.inf:
+                raise ValueError("log_sum_defaults must be one float (nan = not known)")
+            fm.add(Lz)  # rebuilds the postings and recomputes the defaults
+            ix = fm._index
+            # the saved defaults are the same sums, possibly accumulated in another order
+            # (update_place); keep the saved bits so scores match exactly
+            if not np.allclose(ix.defaults[:n], defaults, rtol=1e-9, atol=1e-9):
+                raise ValueError("defaults do not match the place models")
+            ix.defaults[:n] = defaults
+            ix._maybe_rebuild(force=True)
+            ix.s_all = None if np.isnan(s_all) else float(s_all)
+            fm._frames = [f_indices[f_indptr[i]: f_indptr[i + 1]].tolist() for i in range(n)]
+            fm._n_frames = int(params.get("n_frames", f_indices.size))
+            if "training_rows_indptr" in arrays:
+                Xs = _csr_dense("training_rows", arrays, V)
+                if Xs.shape[0] == 0:
+                    raise ValueError("the training sample set is empty")
+                idx = np.asarray(arrays.get("training_indices", np.arange(Xs.shape[0])),
+                                 dtype=np.int64)
+                if idx.shape != (Xs.shape[0],) or np.any(idx < 0) or np.any(np.diff(idx) <= 0):
+                    raise ValueError("training_indices must be sorted distinct non-negative ints, "
+                                     "one per training row")
+                tix = fm._new_index()
+                tix.add(Xs)
+                tix._maybe_rebuild(force=True)
+                fm._train_index = tix
+                fm._training_indices = idx
+        except (KeyError, ValueError, TypeError) as exc:
+            raise FormatError(f"{path}: invalid FAB-MAP 2.0 map ({exc})") from exc
+        return fm
+
+
+def _csr_arrays(prefix, rows, dtype=np.int32):
+    """``{prefix_indptr, prefix_indices}`` of a list of 1-D integer arrays."""
+    indptr = np.zeros(len(rows) + 1, dtype=np.int64)
+    indptr[1:] = np.cumsum([r.size for r in rows], dtype=np.int64)
+    indices = np.concatenate(rows).astype(dtype) if rows else np.empty(0, dtype=dtype)
+    return {f"{prefix}_indptr": indptr, f"{prefix}_indices": indices}
+
+
+def _csr_parts(prefix, arrays):
+    indptr = np.asarray(arrays[f"{prefix}_indptr"])
+    indices = np.asarray(arrays[f"{prefix}_indices"])
+    if indptr.ndim != 1 or indices.ndim != 1 or indptr.dtype.kind not in "iu" \
+            or indices.dtype.kind not in "iu":
+        raise ValueError(f"{prefix}_indptr/{prefix}_indices must be 1-D integer arrays")
+    indptr = indptr.astype(np.int64)
+    if indptr.size < 1 or indptr[0] != 0 or np.any(np.diff(indptr) < 0) \
+            or indptr[-1] != indices.size:
+        raise ValueError(f"{prefix}_indptr/{prefix}_indices are not a valid CSR layout")
+    return indptr, indices.astype(np.int64)
+
+
+def _csr_dense(prefix, arrays, V):
+    """Dense uint8 (n, V) matrix from a saved CSR of word sets (checked)."""
+    indptr, indices = _csr_parts(prefix, arrays)
+    n = indptr.size - 1
+    if indices.size and (indices.min() < 0 or indices.max() >= V):
+        raise ValueError(f"{prefix}_indices has words outside [0, {V})")
+    rows = np.repeat(np.arange(n), np.diff(indptr))
+    out = np.zeros((n, V), dtype=np.uint8)
+    out[rows, indices] = 1
+    if int(out.sum()) != indices.size:
+        raise ValueError(f"{prefix}_indices repeats a word within a row")
+    return out
