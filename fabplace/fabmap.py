@@ -34,6 +34,23 @@ _MODELS = ("chow_liu", "naive_bayes")
 _NEW_PLACE = ("mean_field", "sampled", None)
 
 
+def _check_map_params(owner, tree, model, new_place, n_samples, smoothing) -> None:
+    """Validation shared by :class:`FabMap` and ``FabMap2`` constructors."""
+    if not isinstance(tree, ChowLiuTree):
+        raise TypeError(f"tree must be a fitted ChowLiuTree, got {type(tree).__name__}")
+    if not hasattr(tree, "parent_"):
+        raise NotFittedError(f"{owner} needs a fitted ChowLiuTree: call tree.fit(X) first")
+    if model not in _MODELS:
+        raise ValueError(f"model must be one of {_MODELS}, got {model!r}")
+    if new_place not in _NEW_PLACE:
+        raise ValueError(f"new_place must be one of {_NEW_PLACE}, got {new_place!r}")
+    if isinstance(n_samples, bool) or not isinstance(n_samples, numbers.Integral) or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
+    if isinstance(smoothing, bool) or not isinstance(smoothing, numbers.Real) \
+            or not np.isfinite(smoothing) or not 0.0 <= smoothing <= 1.0:
+        raise ValueError(f"smoothing must be a float in [0, 1], got {smoothing!r}")
+
+
 def _detector_array(value, name, V):
     if isinstance(value, (bool, np.bool_)):
         raise TypeError(f"{name} must be a probability or an array of shape ({V},), got {value!r}")
@@ -167,19 +184,7 @@ class FabMap:
     def __init__(self, tree, *, p_obs_given_exists=0.39, p_obs_given_absent=0.005,
                  model="chow_liu", new_place="mean_field", n_samples=3000, smoothing=0.99,
                  random_state=None):
-        if not isinstance(tree, ChowLiuTree):
-            raise TypeError(f"tree must be a fitted ChowLiuTree, got {type(tree).__name__}")
-        if not hasattr(tree, "parent_"):
-            raise NotFittedError("FabMap needs a fitted ChowLiuTree: call tree.fit(X) first")
-        if model not in _MODELS:
-            raise ValueError(f"model must be one of {_MODELS}, got {model!r}")
-        if new_place not in _NEW_PLACE:
-            raise ValueError(f"new_place must be one of {_NEW_PLACE}, got {new_place!r}")
-        if isinstance(n_samples, bool) or not isinstance(n_samples, numbers.Integral) or n_samples < 1:
-            raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
-        if isinstance(smoothing, bool) or not isinstance(smoothing, numbers.Real) \
-                or not np.isfinite(smoothing) or not 0.0 <= smoothing <= 1.0:
-            raise ValueError(f"smoothing must be a float in [0, 1], got {smoothing!r}")
+        _check_map_params(type(self).__name__, tree, model, new_place, n_samples, smoothing)
         self.tree = tree
         self.p_obs_given_exists = p_obs_given_exists
         self.p_obs_given_absent = p_obs_given_absent

@@ -25,7 +25,12 @@ from ._kernels.inverted import _accumulate_jit, _top_untouched_jit
 from .chow_liu import ChowLiuTree, _check_binary
 from .exceptions import FormatError, NotFittedError
 from .io import load_npz, save_npz
-from .fabmap import _MODELS, _NEW_PLACE, _detector_array, _term_tables, _updated_models
+from .fabmap import (
+    _check_map_params,
+    _detector_array,
+    _term_tables,
+    _updated_models,
+)
 from .posterior import PlaceMatch, log_posterior, posterior
 
 logger = logging.getLogger(__name__)
@@ -352,19 +357,7 @@ class FabMap2:
     def __init__(self, tree, *, p_obs_given_exists=0.39, p_obs_given_absent=0.005,
                  model="chow_liu", new_place="mean_field", n_samples=3000, smoothing=0.99,
                  random_state=None):
-        if not isinstance(tree, ChowLiuTree):
-            raise TypeError(f"tree must be a fitted ChowLiuTree, got {type(tree).__name__}")
-        if not hasattr(tree, "parent_"):
-            raise NotFittedError("FabMap2 needs a fitted ChowLiuTree: call tree.fit(X) first")
-        if model not in _MODELS:
-            raise ValueError(f"model must be one of {_MODELS}, got {model!r}")
-        if new_place not in _NEW_PLACE:
-            raise ValueError(f"new_place must be one of {_NEW_PLACE}, got {new_place!r}")
-        if isinstance(n_samples, bool) or not isinstance(n_samples, numbers.Integral) or n_samples < 1:
-            raise ValueError(f"n_samples must be an integer >= 1, got {n_samples!r}")
-        if isinstance(smoothing, bool) or not isinstance(smoothing, numbers.Real) \
-                or not np.isfinite(smoothing) or not 0.0 <= smoothing <= 1.0:
-            raise ValueError(f"smoothing must be a float in [0, 1], got {smoothing!r}")
+        _check_map_params(type(self).__name__, tree, model, new_place, n_samples, smoothing)
         self.tree = tree
         self.p_obs_given_exists = p_obs_given_exists
         self.p_obs_given_absent = p_obs_given_absent
