@@ -18,6 +18,7 @@ from . import __version__
 
 logger = logging.getLogger("fabplace.cli")
 
+VARIANTS = ("fabmap1", "fabmap2")
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
 
 
@@ -66,6 +67,8 @@ def _config(args) -> dict:
         cfg["loop_closure"]["geometric_verification"] = False
     if getattr(args, "new_place", None):
         cfg["fabmap"]["new_place"] = args.new_place
+    if getattr(args, "variant", None):
+        cfg["fabmap"]["variant"] = args.variant
     return cfg
 
 
@@ -93,6 +96,34 @@ def _models(args):
             "--train DIR, e.g. --train-groups ../shared/data/lip6-outdoor --train-frames 0:460"
         )
     return models
+
+
+_MATRIX_SUFFIXES = (".npy", ".npz", ".yml", ".yaml", ".xml", ".json", ".gz")
+
+
+def _is_matrix_file(value) -> bool:
+    """``--observations`` names a preset (bow+colour) or an observation-matrix file."""
+    return bool(value) and (str(value).lower().endswith(_MATRIX_SUFFIXES) or Path(value).is_file())
+
+
+def _load_tree(path):
+    from .chow_liu import ChowLiuTree
+
+    name = str(path).lower().removesuffix(".gz")
+    if name.endswith((".yml", ".yaml", ".xml", ".json")):
+        from .openfabmap_io import read_chow_liu_tree
+
+        return read_chow_liu_tree(path)
+    return ChowLiuTree.load(path)
+
+
+def _save_tree(tree, path) -> Path:
+    name = str(path).lower().removesuffix(".gz")
+    if name.endswith((".yml", ".yaml", ".xml", ".json")):
+        from .openfabmap_io import write_chow_liu_tree
+
+        return write_chow_liu_tree(path, tree)
+    return tree.save(path)
 
 
 # ---------------------------------------------------------------------------- commands
@@ -166,16 +197,101 @@ def cmd_tree(args) -> int:
     from .encoder import ObservationEncoder
     from .io import save_observations
 
-    encoder = ObservationEncoder.load(args.encoder)
-    images = _training_images(args.images, args.frames)
-    X, _ = encoder.encode_many(images, progress=not args.quiet)
+    if args.observations:
+        if args.images or args.encoder:
+            raise SystemExit("fabplace tree: give either --observations FILE or images with --encoder")
+        from .batch import load_observation_matrix
+
+        X = load_observation_matrix(args.observations)
+        images = []
+        if args.frames:
+            a, _, b = args.frames.partition(":")
+            X = X[int(a or 0): int(b) if b else None]
+    else:
+        if not args.images or not args.encoder:
+            raise SystemExit("fabplace tree: needs training images and --encoder, or --observations FILE")
+        encoder = ObservationEncoder.load(args.encoder)
+        images = _training_images(args.images, args.frames)
+        X, _ = encoder.encode_many(images, progress=not args.quiet)
+    if X.shape[0] < 2:
+        raise SystemExit(f"fabplace tree: need at least 2 training observations, got {X.shape[0]}")
     t0 = time.perf_counter()
-    tree = ChowLiuTree().fit(X)
-    path = tree.save(args.out)
+    tree = ChowLiuTree(info_threshold=args.min_mi or 0.0).fit(X)
+    path = _save_tree(tree, args.out)
     print(f"Chow-Liu tree over {X.shape[1]} bits from {X.shape[0]} images in "
           f"{time.perf_counter() - t0:.1f} s; wrote {path}")
     if args.observations_out:
         print(f"wrote {save_observations(args.observations_out, X, params={'images': [str(p) for p in images]})}")
+    return 0
+
+
+def _cmd_run_matrices(args, cfg) -> int:
+    """``fabplace run --observations TEST.npy ...``: openFABMAP-style batch comparison."""
+    from .batch import compare_sequence, compare_to_map, load_observation_matrix
+    from .evaluation.protocol import build_fabmap
+    from .evaluation.report import write_csv
+    from .io import atomic_write
+    from .openfabmap_io import write_text_results
+
+    if args.images:
+        raise SystemExit("fabplace run: give an image folder or --observations FILE, not both")
+    Z = load_observation_matrix(args.observations)
+    train = load_observation_matrix(args.train_observations) if args.train_observations else None
+    if args.tree:
+        tree = _load_tree(args.tree)
+    elif train is not None:
+        from .chow_liu import ChowLiuTree
+
+        t0 = time.perf_counter()
+        tree = ChowLiuTree().fit(train)
+        logger.info("Chow-Liu tree from %d training rows in %.2f s", train.shape[0], time.perf_counter() - t0)
+    else:
+        raise SystemExit("fabplace run: --observations needs --tree FILE or --train-observations FILE "
+                         "(to learn the Chow-Liu tree)")
+    for what, X in (("--observations", Z), ("--train-observations", train)):
+        if X is not None and X.shape[1] != tree.n_words_:
+            raise SystemExit(f"fabplace run: {what} has {X.shape[1]} words per row but the tree has "
+                             f"{tree.n_words_}; they must come from the same vocabulary")
+    if cfg["fabmap"]["new_place"] == "sampled" and train is None:
+        raise SystemExit("fabplace run: --new-place sampled needs --train-observations")
+    fabmap = build_fabmap(tree, cfg, train)
+    window = 0 if args.window is None else args.window
+    if args.map_observations:
+        M = load_observation_matrix(args.map_observations)
+        if M.shape[1] != tree.n_words_:
+            raise SystemExit(f"fabplace run: --map-observations has {M.shape[1]} words per row, the tree {tree.n_words_}")
+        fabmap.add(M)
+        result = compare_to_map(fabmap, Z, progress=not args.quiet)
+    else:
+        result = compare_sequence(fabmap, Z, window=window, progress=not args.quiet)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name, arr in (("posteriors.npy", result.posterior), ("log_likelihoods.npy", result.log_likelihood)):
+        with atomic_write(out / name) as fh:
+            np.save(fh, arr, allow_pickle=False)
+    written = ["posteriors.npy", "log_likelihoods.npy", "timings.csv", "summary.json"]
+    if not args.map_observations:
+        write_text_results(out / "results.txt", result.posterior)
+        written.insert(2, "results.txt")
+    write_csv(out / "timings.csv", [
+        {"query": i, "n_places": int(result.n_places[i]), "compare_ms": 1e3 * result.compare_seconds[i],
+         "add_ms": 1e3 * result.add_seconds[i]} for i in range(Z.shape[0])])
+    cmp_ms = 1e3 * result.compare_seconds
+    best = np.argmax(result.posterior, axis=1) if Z.shape[0] else np.zeros(0, int)
+    summary = {
+        "variant": cfg["fabmap"]["variant"], "model": cfg["fabmap"]["model"],
+        "new_place": cfg["fabmap"]["new_place"], "n_queries": int(Z.shape[0]), "n_words": int(tree.n_words_),
+        "mode": "map" if args.map_observations else "sequence", "window": window,
+        "median_compare_ms": float(np.median(cmp_ms)) if cmp_ms.size else None,
+        "total_seconds": float(result.compare_seconds.sum() + result.add_seconds.sum()),
+        "n_best_new_place": int(np.sum(best == 0)),
+    }
+    with atomic_write(out / "summary.json", "w") as fh:
+        json.dump(summary, fh, indent=2)
+    print(f"{Z.shape[0]} queries x {tree.n_words_} words, variant {summary['variant']}: median "
+          f"{summary['median_compare_ms'] or 0:.3f} ms per query; best hypothesis is the new place for "
+          f"{summary['n_best_new_place']}")
+    print(f"wrote {', '.join(written)} to {out}/")
     return 0
 
 
@@ -184,6 +300,14 @@ def cmd_run(args) -> int:
     from .evaluation.report import write_csv
 
     cfg = _config(args)
+    if _is_matrix_file(getattr(args, "observations", None)):
+        return _cmd_run_matrices(args, cfg)
+    for flag in ("train_observations", "map_observations", "tree"):
+        if getattr(args, flag, None):
+            raise SystemExit(f"fabplace run: --{flag.replace('_', '-')} goes with --observations FILE "
+                             "(an observation matrix), not with images")
+    if not args.images:
+        raise SystemExit("fabplace run: give an image folder, or --observations FILE (an observation matrix)")
     models = _models(args)
     images = _list_images([args.images])
     if not models.encoder.uses_words:
@@ -307,6 +431,9 @@ def _add_config(p):
     p.add_argument("--window", type=int, help="frames excluded from the hypotheses (default 40)")
     p.add_argument("--new-place", choices=["mean_field", "sampled"], help="new-place model")
     p.add_argument("--no-geometric", action="store_true", help="turn off geometric verification")
+    p.add_argument("--variant", choices=VARIANTS,
+                   help="FAB-MAP inference: fabmap1 (exact, default), fabmap2 (inverted index, same "
+                        "posteriors for one-image places)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -340,10 +467,25 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_evaluate)
 
-    p = sub.add_parser("run", help="online loop closure over an image folder; detections CSV + map",
-                       description="Process images in sorted-name order as one online sequence.")
-    p.add_argument("images", help="image folder (or dataset folder)")
-    p.add_argument("--out", required=True, help="output folder (detections.csv, map.npz, models/)")
+    p = sub.add_parser(
+        "run", help="online loop closure over an image folder, or batch FAB-MAP on observation matrices",
+        description="Images: process them in sorted-name order as one online sequence (detections.csv, "
+                    "map.npz). Observation matrices (--observations TEST.npy|.npz|.yml): openFABMAP's "
+                    "batch mode, each row compared with the new place and all earlier rows, then added "
+                    "(or with --map-observations: against a fixed map); writes posteriors.npy "
+                    "(n, n+1; column 0 = new place, column j+1 = place j), log_likelihoods.npy, "
+                    "results.txt (openFABMAP's text layout), timings.csv and summary.json.",
+        epilog="Example: fabplace run --observations test.npy --train-observations train.npy "
+               "--variant fabmap2 --out out/")
+    p.add_argument("images", nargs="?", help="image folder (or dataset folder)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--train-observations", metavar="FILE",
+                   help="training observation matrix (.npy / .npz / openFABMAP BOWImageDescs .yml): "
+                        "learns the tree when --tree is absent, and feeds --new-place sampled")
+    p.add_argument("--map-observations", metavar="FILE",
+                   help="fixed map observation matrix: score every --observations row against it")
+    p.add_argument("--tree", metavar="FILE", help="Chow-Liu tree (.npz from `fabplace tree`, or "
+                   "openFABMAP's ChowLiuTree .yml) for --observations")
     _add_models(p)
     _add_config(p)
     _add_common(p)
@@ -377,11 +519,17 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_vocab)
 
-    p = sub.add_parser("tree", help="train a Chow-Liu tree with an encoder",
-                       description="Encode training images and learn the Chow-Liu tree over their bits.")
-    p.add_argument("images", nargs="+", help="image files, folders or datasets")
-    p.add_argument("--encoder", required=True, help="NAME.encoder.npz from `fabplace vocab`")
-    p.add_argument("--out", required=True, help="NAME.tree.npz")
+    p = sub.add_parser("tree", help="train a Chow-Liu tree from images (with an encoder) or an observation matrix",
+                       description="Learn the Chow-Liu tree over the bits of encoded training images, or of "
+                                   "a precomputed observation matrix (--observations).")
+    p.add_argument("images", nargs="*", help="image files, folders or datasets")
+    p.add_argument("--encoder", help="NAME.encoder.npz from `fabplace vocab` (with images)")
+    p.add_argument("--observations", metavar="FILE",
+                   help="training observation matrix instead of images: .npy (rows = images, columns = "
+                        "words, > 0 = observed), fabplace .npz, or openFABMAP BOWImageDescs .yml")
+    p.add_argument("--out", required=True, help="NAME.tree.npz, or .yml for openFABMAP's 4 x V ChowLiuTree")
+    p.add_argument("--min-mi", type=float, help="drop tree edges with mutual information below this "
+                   "(openFABMAP's lower bound, e.g. 0.0005; default: keep the full tree)")
     p.add_argument("--observations-out", help="also write the training observations (NAME.train.npz)")
     p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
     _add_common(p)

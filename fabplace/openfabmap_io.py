@@ -52,6 +52,7 @@ __all__ = [
     "read_chow_liu_tree", "write_chow_liu_tree",
     "read_bow_descriptors", "write_bow_descriptors",
     "read_results", "write_results",
+    "read_text_results", "write_text_results",
 ]
 
 
@@ -383,3 +384,109 @@ def write_results(path: str | os.PathLike, posteriors) -> Path:
     if not np.isfinite(P).all():
         raise ValueError("posteriors contain NaN or inf; write 0 for non-existent hypotheses")
     return _write_matrix(path, RESULTS_NODE, P)
+
+
+# ------------------------------------------------------------------ plain-text results
+def read_text_results(path: str | os.PathLike) -> np.ndarray:
+    """Read the plain-text confusion matrix written by openFABMAP's command-line sample.
+
+    ``openFABMAPcli`` (``RunOpenFABMAP``, "all" mode) writes an n x n matrix, one row per
+    query, values separated by spaces: entry (i, i) is p(new place | Z_i) and entry (i, j),
+    j < i, is p(place j | Z_i) (place j = test image j); the rest are 0. This converts it to
+    fabplace's layout.
+
+    Parameters
+    ----------
+    path : path-like
+        Text file of n lines with n numbers each.
+
+    Returns
+    -------
+    ndarray of float64, shape (n, n + 1)
+        Column 0 = new place (the diagonal), column j + 1 = place j (the lower triangle);
+        entries for places that did not exist yet (j >= i) are 0.
+
+    Raises
+    ------
+    FormatError
+        Missing file, a non-numeric token, ragged or non-square matrix, NaN/inf, negative
+        values or rows that are not probabilities (sum far from 1).
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(f"{path}: no such file (expected openFABMAP's text results)")
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise FormatError(f"{path}: cannot read as text ({exc})") from exc
+    rows = [line.split() for line in text.splitlines() if line.strip()]
+    n = len(rows)
+    M = np.zeros((n, n), dtype=np.float64)
+    for i, toks in enumerate(rows):
+        if len(toks) != n:
+            raise FormatError(f"{path}: line {i + 1} has {len(toks)} values; openFABMAP's "
+                              f"results are a square matrix ({n} lines, so {n} values each)")
+        try:
+            M[i] = [float(t) for t in toks]
+        except ValueError as exc:
+            raise FormatError(f"{path}: line {i + 1}: {exc}") from None
+    if not np.isfinite(M).all():
+        raise FormatError(f"{path}: contains NaN or inf")
+    if n and M.min() < 0:
+        raise FormatError(f"{path}: contains negative values; expected probabilities")
+    if n and np.triu(M, 1).any():
+        i, j = np.argwhere(np.triu(M, 1))[0]
+        raise FormatError(f"{path}: entry ({i}, {j}) above the diagonal is non-zero; "
+                          "openFABMAP's 'all' mode only fills places j < i")
+    P = np.zeros((n, n + 1), dtype=np.float64)
+    P[:, 0] = np.diag(M)
+    P[:, 1:] = np.tril(M, -1)
+    sums = P.sum(axis=1)
+    # openFABMAP prints 6 significant digits, so rows sum to 1 only up to ~n * 5e-6
+    bad = np.abs(sums - 1.0) > 1e-4 * max(n, 1)
+    if n and bad.any():
+        i = int(np.flatnonzero(bad)[0])
+        raise FormatError(f"{path}: row {i} sums to {sums[i]:.6g}, not 1; not a posterior matrix")
+    return P
+
+
+def write_text_results(path: str | os.PathLike, posteriors) -> Path:
+    """Write an (n, n + 1) posterior matrix as openFABMAP's plain-text n x n confusion matrix.
+
+    The inverse of :func:`read_text_results` for sequence ("all" mode) results: the new-place
+    column goes on the diagonal, place j < i at (i, j). Values are printed with 17
+    significant digits (openFABMAP itself prints 6). The write is atomic.
+
+    Parameters
+    ----------
+    path : path-like
+    posteriors : array-like of float, shape (n, n + 1)
+        Column 0 = new place, column j + 1 = place j; entries with j >= i must be 0.
+
+    Returns
+    -------
+    Path
+    """
+    from .io import atomic_write
+
+    P = np.asarray(posteriors)
+    if P.dtype == object or P.dtype.kind not in "biuf":
+        raise TypeError(f"posteriors have dtype {P.dtype}; expected floats")
+    P = P.astype(np.float64, copy=False)
+    if P.ndim != 2 or P.shape[1] != P.shape[0] + 1:
+        raise ValueError(f"posteriors must have shape (n, n + 1) (column 0 = new place), got {P.shape}")
+    if not np.isfinite(P).all():
+        raise ValueError("posteriors contain NaN or inf")
+    n = P.shape[0]
+    places = P[:, 1:]
+    if np.triu(places).any():
+        i, j = np.argwhere(np.triu(places))[0]
+        raise ValueError(f"posterior of place {j} for query {i} is non-zero, but the text format "
+                         "only holds places j < i (sequence 'all' mode)")
+    M = np.tril(places, -1)
+    M[np.arange(n), np.arange(n)] = P[:, 0]
+    text = "".join(" ".join(f"{v:.17g}" for v in row) + " \n" for row in M)
+    path = Path(path)
+    with atomic_write(path, "w") as fh:
+        fh.write(text)
+    return path
