@@ -46,6 +46,33 @@ def places(n, p, rng):
     return (rng.random((n, p.size)) < p).astype(np.uint8)
 
 
+def real_word_statistics():
+    """How many postings a FAB-MAP 2.0 query would visit with real BoW statistics.
+
+    Uses the training observations shipped with the words-only bundle (lip6 frames, 1500
+    SIFT words): the cost per query is sum over the query's words of their document frequency,
+    times n_places. Also what a stop-word cut (drop words seen in more than max_df of the
+    images) would leave.
+    """
+    from fabplace.training import load_models
+
+    try:
+        models = load_models(name="bow")
+    except Exception:  # noqa: BLE001 - the figure is optional
+        return None
+    X = models.training_observations.astype(np.float64)
+    df = X.mean(axis=0)
+    cuts = []
+    for cut in (0.2, 0.1, 0.05):
+        keep = df <= cut
+        cuts.append({"max_df": cut,
+                     "postings_per_query_over_n": float(np.median(X[:, keep] @ df[keep])),
+                     "words_kept_per_image": float(X[:, keep].sum(1).mean())})
+    return {"n_words": int(X.shape[1]), "n_images": int(X.shape[0]),
+            "words_per_image": float(X.sum(1).mean()),
+            "postings_per_query_over_n": float(np.median(X @ df)), "cuts": cuts}
+
+
 def median_ms(fn, Q):
     fn(Q[0])  # warm-up (JIT)
     out = []
@@ -109,11 +136,18 @@ def main():
                   f"postings {row['postings_bytes_per_place']:6.1f} B/place  "
                   f"top1 {row['top1_is_source_place']:.2f}", flush=True)
         del f1, f2
+    real = real_word_statistics()
+    if real:
+        print(f"real words (shipped bow bundle, {real['n_words']} words, {real['n_images']} images): "
+              f"{real['words_per_image']:.0f} words/image, median postings visited per query = "
+              f"{real['postings_per_query_over_n']:.1f} x n_places; with a document-frequency cut at "
+              + ", ".join(f"{c['max_df']:.0%}: {c['postings_per_query_over_n']:.2f} x n "
+                          f"({c['words_kept_per_image']:.0f} words/image kept)" for c in real["cuts"]))
     if args.json:
         meta = {"python": platform.python_version(), "machine": platform.machine(),
                 "numba_threads": 1, "queries": args.queries}
         with open(args.json, "w") as fh:
-            json.dump({"meta": meta, "rows": rows}, fh, indent=1)
+            json.dump({"meta": meta, "rows": rows, "real_word_statistics": real}, fh, indent=1)
 
 
 if __name__ == "__main__":
