@@ -363,6 +363,8 @@ def cmd_evaluate(args) -> int:
     from .datasets import load_dataset
     from .evaluation.run import evaluate_dataset
 
+    if args.hierarchical:
+        return _cmd_evaluate_hierarchical(args)
     cfg = _config(args)
     dataset = load_dataset(args.dataset)
     models = _models(args)
@@ -370,6 +372,96 @@ def cmd_evaluate(args) -> int:
     print((Path(args.out) / "metrics.md").read_text())
     print(f"outputs in {args.out}: metrics.json, metrics.md, metrics.csv, detections.csv"
           + ("" if args.no_plots else ", pr_curve.png, posterior_matrix.png"))
+    return 0
+
+
+def _compact_inputs(args):
+    """Map (and query) images of ``args.dataset``: a dataset folder or a plain image folder."""
+    from .datasets import load_dataset
+    from .evaluation.compact_eval import localization_split
+
+    root = Path(args.dataset)
+    if (root / "dataset.json").exists():
+        return localization_split(load_dataset(root), tolerance=getattr(args, "tolerance", None))
+    return None
+
+
+def _n_clusters(args, n_map: int) -> int:
+    if args.n_clusters is not None:
+        return args.n_clusters
+    # paper A's compact maps keep 1-12 % of the images; 5 % (at least 2) is the middle
+    return max(2, min(n_map, round(0.05 * n_map)))
+
+
+def cmd_compact(args) -> int:
+    from .evaluation.compact_eval import cluster_summary, compute_descriptors, plot_clusters, write_json
+    from .compact import build_compact_map
+    from .evaluation.report import write_csv
+
+    split = _compact_inputs(args)
+    images = split.map_images if split is not None else _list_images([args.dataset])
+    t0 = time.perf_counter()
+    X = compute_descriptors(images, args.descriptor, progress=not args.quiet)
+    t_desc = time.perf_counter() - t0
+    n_c = _n_clusters(args, len(images))
+    t0 = time.perf_counter()
+    cm = build_compact_map(X, n_c, method=args.method, metric=args.metric, random_state=args.seed)
+    t_build = time.perf_counter() - t0
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cm.save(out / "compact_map.npz")
+    write_csv(out / "clusters.csv", [{"frame": i, "image": Path(p).name, "cluster": int(cm.labels[i])}
+                                     for i, p in enumerate(images)])
+    summary = {"descriptor": args.descriptor, "descriptor_seconds": t_desc, "build_seconds": t_build,
+               **cluster_summary(cm)}
+    if split is not None:
+        summary["protocol"] = split.protocol
+    write_json(out / "summary.json", summary)
+    plot_clusters(cm, out / "clusters.png", title=f"{args.descriptor} / {args.method}: {cm.n_clusters} clusters "
+                                                   f"of {cm.n_images} map images")
+    print(f"{cm.n_images} map images -> {cm.n_clusters} clusters ({args.method}, {args.descriptor}, {args.metric}); "
+          f"silhouette of descriptors {summary['silhouette_descriptors']:.3f}, of frame positions "
+          f"{summary['silhouette_points']:.3f}")
+    print(f"wrote compact_map.npz, clusters.csv, clusters.png, summary.json to {out}/")
+    return 0
+
+
+def _cmd_evaluate_hierarchical(args) -> int:
+    from .evaluation.compact_eval import compute_descriptors, evaluate_compact, plot_clusters, write_json
+    from .evaluation.report import write_csv
+
+    split = _compact_inputs(args)
+    if split is None:
+        raise SystemExit(f"fabplace evaluate --hierarchical: {args.dataset} is not a dataset folder (dataset.json)")
+    X = compute_descriptors(split.map_images, args.descriptor, progress=not args.quiet)
+    Q = compute_descriptors(split.query_images, args.descriptor, progress=not args.quiet)
+    cm, m = evaluate_compact(split, X, Q, n_clusters=_n_clusters(args, len(split.map_images)),
+                             method=args.method, metric=args.metric, top_k=args.top_k_clusters,
+                             random_state=args.seed)
+    m["descriptor"] = args.descriptor
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cm.save(out / "compact_map.npz")
+    write_json(out / "metrics.json", m)
+    keys = ["accuracy", "accuracy_strict", "cluster_hit_rate", "distance_evaluations_per_query", "ms_per_query"]
+    rows = [{"localisation": "hierarchical", **{k: m[k] for k in keys}},
+            {"localisation": "flat", "accuracy": m["flat_accuracy"], "accuracy_strict": m["flat_accuracy_strict"],
+             "cluster_hit_rate": "", "distance_evaluations_per_query": m["flat_distance_evaluations_per_query"],
+             "ms_per_query": m["flat_ms_per_query"]}]
+    write_csv(out / "metrics.csv", rows)
+    fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
+    md = [f"# Hierarchical localisation: {args.descriptor}, {args.method}, {cm.n_clusters} clusters, "
+          f"{args.metric}, top {args.top_k_clusters}", "", m["protocol"] + f"; tolerance ±{m['tolerance']} frames. "
+          "No metric positions: accuracy is place-match accuracy under the dataset's ground truth.", "",
+          "| localisation | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
+    md += ["| " + " | ".join(fmt(r[k]) if k in r else "" for k in ["localisation", *keys]) + " |" for r in rows]
+    from .io import atomic_write
+
+    with atomic_write(out / "metrics.md", "w") as fh:
+        fh.write("\n".join(md) + "\n")
+    plot_clusters(cm, out / "clusters.png")
+    print("\n".join(md))
+    print(f"outputs in {out}: metrics.json, metrics.md, metrics.csv, compact_map.npz, clusters.png")
     return 0
 
 
@@ -436,6 +528,19 @@ def _add_config(p):
                         "posteriors for one-image places)")
 
 
+def _add_compact_options(p, *, seed=True):
+    p.add_argument("--descriptor", default="gist", choices=["gist", "hog", "fs", "gist_panoramic", "gist_paya",
+                                                             "colour", "edge"],
+                   help="global descriptor (default: gist)")
+    p.add_argument("--method", default="spectral", choices=["spectral", "som", "downsample"],
+                   help="clustering (default: spectral); downsample = keep every k-th image")
+    p.add_argument("--n-clusters", type=int, help="clusters n_c (default: 5%% of the map images)")
+    p.add_argument("--metric", default="euclidean", choices=["euclidean", "cosine", "correlation"],
+                   help="distance for clustering and localisation (default: euclidean)")
+    if seed:  # `evaluate` already has --seed (for --train)
+        p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="fabplace",
@@ -462,10 +567,28 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--tolerance", type=int, help="match tolerance in frames (default: the dataset's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--hierarchical", action="store_true",
+                   help="localise the queries in a compact map of global descriptors (coarse: nearest "
+                        "cluster representative, fine: nearest image inside) against flat nearest neighbour; "
+                        "options below")
+    p.add_argument("--top-k-clusters", type=int, default=1, help="with --hierarchical: clusters searched (default 1)")
+    _add_compact_options(p, seed=False)
     _add_models(p)
     _add_config(p)
     _add_common(p)
     p.set_defaults(func=cmd_evaluate)
+
+    p = sub.add_parser("compact", help="cluster a map's global descriptors into a compact two-layer map",
+                       description="Build a compact map (paper A): global descriptors of the map images, "
+                                   "clustered by spectral clustering, a SOM or plain downsampling; writes "
+                                   "compact_map.npz, clusters.csv, clusters.png and summary.json. For a dataset "
+                                   "folder the map is its reference traverse (or, for a sequence, the frames "
+                                   "before the first revisit); any other folder is used whole.")
+    p.add_argument("dataset", help="dataset folder (layout v1) or image folder")
+    p.add_argument("--out", required=True, help="output folder")
+    _add_compact_options(p)
+    _add_common(p)
+    p.set_defaults(func=cmd_compact)
 
     p = sub.add_parser(
         "run", help="online loop closure over an image folder, or batch FAB-MAP on observation matrices",

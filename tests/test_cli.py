@@ -8,7 +8,7 @@ import pytest
 from fabplace.cli import build_parser, main
 
 DEMO = Path(str(resources.files("fabplace") / "data" / "demo"))
-COMMANDS = ["demo", "evaluate", "run", "query", "features", "vocab", "tree", "train"]
+COMMANDS = ["demo", "evaluate", "run", "query", "features", "vocab", "tree", "train", "compact"]
 
 
 def test_help_lists_every_subcommand(capsys):
