@@ -2,7 +2,9 @@
 
 Per frame: local features (ORB or SIFT) -> nearest words -> FAB-MAP posterior over the map
 (FAB-MAP 1.0 exact kernel, or FAB-MAP 2.0 top-k + normaliser) -> geometric verification of the
-best candidates (the detector's default: top 5, RANSAC fundamental matrix) -> add the frame.
+best candidates (the detector's default: top 5, RANSAC fundamental matrix; "lazy": only a
+candidate already above the acceptance threshold, same accepted loops; "off": none) -> add
+the frame.
 
 Maps of 1k and 10k places: lip6 has 1063 frames, so the map is first filled with places made
 from real encoded lip6 observations (each a random frame's words, every word kept with
@@ -48,8 +50,10 @@ def orb_encoder(images):
     return enc, ChowLiuTree().fit(X)
 
 
-def run(encoder, tree, images, variant, n_places, n_frames, rng, gv=True):
-    cfg = resolve_config([f"fabmap.variant={variant}", f"loop_closure.geometric_verification={gv}"])
+def run(encoder, tree, images, variant, n_places, n_frames, rng, gv="on"):
+    cfg = resolve_config([f"fabmap.variant={variant}",
+                          f"loop_closure.geometric_verification={gv != 'off'}",
+                          f"loop_closure.lazy_verification={gv == 'lazy'}"])
     fabmap = build_fabmap(tree, cfg)
     det = build_detector(fabmap, cfg)
     # filler places from real observations (features of the source frame kept for GV)
@@ -65,7 +69,7 @@ def run(encoder, tree, images, variant, n_places, n_frames, rng, gv=True):
         t0 = time.perf_counter()
         obs = encoder.encode(images[i])
         t1 = time.perf_counter()
-        res = det.process(obs.bits, features=obs.features if gv else None, frame_id=i)
+        res = det.process(obs.bits, features=obs.features if gv != "off" else None, frame_id=i)
         t2 = time.perf_counter()
         t_enc.append(t1 - t0)
         t_inf.append(res.inference_ms / 1e3)
@@ -96,12 +100,12 @@ def main():
     rows = []
     for feat, (enc, tree) in setups.items():
         for n in ([1000] if args.quick else [1000, 10000]):
-            for variant, gv in (("fabmap1", True), ("fabmap2", True), ("fabmap2", False)):
+            for variant, gv in (("fabmap1", "on"), ("fabmap2", "on"), ("fabmap2", "lazy"), ("fabmap2", "off")):
                 row = run(enc, tree, images, variant, n, args.frames, np.random.default_rng(n), gv)
                 row["features"] = feat
                 row["n_words"] = int(tree.n_words_)
                 rows.append(row)
-                print(f"{feat:4s} {variant:8s} GV {'on ' if gv else 'off'} {n:6d} places: {row['fps']:6.1f} frames/s "
+                print(f"{feat:4s} {variant:8s} GV {gv:4s} {n:6d} places: {row['fps']:6.1f} frames/s "
                       f"({row['frame_ms']:.1f} ms/frame: encode {row['encode_ms']:.1f} ms, FAB-MAP "
                       f"{row['fabmap_ms']:.2f} ms, the rest geometric verification + bookkeeping)",
                       flush=True)

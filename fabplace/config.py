@@ -25,6 +25,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "min_inliers": 20,
         "ratio": 0.8,
         "verify_top_k": 5,
+        # True: RANSAC only for candidates already above the threshold (same accepted
+        # loop closures, much faster online; sub-threshold scores become -inf)
+        "lazy_verification": False,
         "consistency": 1,
         "consistency_tolerance": 3,
         "motion_model": False,

@@ -103,6 +103,11 @@ class LoopClosureDetector:
     verify_top_k : int, default 5
         Geometric verification tries the ``verify_top_k`` most probable places in order
         and keeps the first that passes (its own posterior is then the score).
+    lazy_verification : bool, default False
+        Verify only candidates whose posterior already reaches ``threshold`` (at most one
+        can). The accepted loop closures are exactly the same, and far fewer RANSAC runs
+        are made (the online setting); but frames below the threshold then get score -inf,
+        so precision-recall curves over all scores need the default (False).
     consistency : int, default 1
         Number of consecutive frames whose best places must agree (1 = off).
     consistency_tolerance : int, default 3
@@ -127,6 +132,7 @@ class LoopClosureDetector:
         min_inliers: int = 20,
         ratio: float = 0.8,
         verify_top_k: int = 5,
+        lazy_verification: bool = False,
         consistency: int = 1,
         consistency_tolerance: int = 3,
         motion_model: bool = False,
@@ -153,6 +159,7 @@ class LoopClosureDetector:
         if int(verify_top_k) < 1:
             raise ValueError(f"verify_top_k must be >= 1, got {verify_top_k}")
         self.verify_top_k = int(verify_top_k)
+        self.lazy_verification = bool(lazy_verification)
         self.consistency = int(consistency)
         self.consistency_tolerance = int(consistency_tolerance)
         self.motion_model = bool(motion_model)
@@ -258,6 +265,9 @@ class LoopClosureDetector:
         if best >= 0 and self.geometric_verification:
             # try the most probable places in turn; the first that passes is the candidate
             order = np.argsort(-log_post[1:], kind="stable")[: self.verify_top_k]
+            if self.lazy_verification:
+                # only a candidate at or above the threshold can be accepted
+                order = order[probs[1 + order] >= self.threshold]
             verified = False
             for cand in order:
                 check = verify_pair(

@@ -127,3 +127,38 @@ def test_geometric_verification_needs_features(tree):
     det = LoopClosureDetector(FabMap(tree), geometric_verification=True)
     with pytest.raises(ValueError, match="features"):
         det.process(np.zeros(V, np.uint8))
+
+
+def test_lazy_verification_accepts_exactly_the_same_loops(monkeypatch):
+    """Real images (the embedded lip6 sample): lazy RANSAC changes scores, not decisions."""
+    from importlib import resources
+
+    import fabplace.loop_closure as lc
+    from fabplace.datasets import load_dataset
+    from fabplace.training import load_models
+
+    ds = load_dataset(str(resources.files("fabplace") / "data" / "demo"))
+    models = load_models(name="bow")
+    obs, feats = models.encoder.encode_many(ds.map_images)
+    calls = {"n": 0}
+    real_verify = lc.verify_pair
+
+    def counting(*a, **k):
+        calls["n"] += 1
+        return real_verify(*a, **k)
+
+    monkeypatch.setattr(lc, "verify_pair", counting)
+    runs = {}
+    for lazy in (False, True):
+        calls["n"] = 0
+        det = LoopClosureDetector(FabMap(models.tree), window=5, geometric_verification=True,
+                                  lazy_verification=lazy)
+        res = [det.process(o, features=f) for o, f in zip(obs, feats)]
+        runs[lazy] = ([(r.frame, r.best_frame) for r in res if r.accepted], calls["n"],
+                      [r.score for r in res])
+    assert runs[False][0] == runs[True][0]
+    assert len(runs[True][0]) > 0  # the sample has revisits that are accepted
+    assert runs[True][1] < runs[False][1]
+    # accepted frames keep their score; the others may drop to -inf
+    for a, b in zip(runs[False][2], runs[True][2]):
+        assert b == a or b == -np.inf

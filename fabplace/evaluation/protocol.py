@@ -71,6 +71,7 @@ def build_detector(fabmap: FabMap, config: dict) -> LoopClosureDetector:
         min_inliers=lc["min_inliers"],
         ratio=lc["ratio"],
         verify_top_k=lc["verify_top_k"],
+        lazy_verification=lc.get("lazy_verification", False),
         consistency=lc["consistency"],
         consistency_tolerance=lc["consistency_tolerance"],
         motion_model=lc["motion_model"],
