@@ -27,6 +27,8 @@ _EXPORTS = {
     "mutual_information": "chow_liu",
     "FabMap": "fabmap",
     "FabMap2": "fabmap2",
+    "FabMapLUT": "fabmap_fast",
+    "FabMapFBO": "fabmap_fast",
     "DescriptorBinarizer": "binarize",
     "DescriptorGroup": "encoder",
     "make_descriptor": "descriptors",

@@ -18,7 +18,7 @@ from . import __version__
 
 logger = logging.getLogger("fabplace.cli")
 
-VARIANTS = ("fabmap1", "fabmap2")
+VARIANTS = ("fabmap1", "fabmap2", "lut", "fbo")  # = evaluation.protocol.VARIANTS (kept light here)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
 
 
@@ -525,7 +525,9 @@ def _add_config(p):
     p.add_argument("--no-geometric", action="store_true", help="turn off geometric verification")
     p.add_argument("--variant", choices=VARIANTS,
                    help="FAB-MAP inference: fabmap1 (exact, default), fabmap2 (inverted index, same "
-                        "posteriors for one-image places)")
+                        "posteriors for one-image places), lut (openFABMAP's integer look-up table, "
+                        "log-likelihoods within V*1e-6), fbo (fast bail-out: approximate, faster on "
+                        "revisits)")
 
 
 def _add_compact_options(p, *, seed=True):

@@ -9,7 +9,8 @@ from typing import Any, Mapping
 DEFAULT_CONFIG: dict[str, Any] = {
     "fabmap": {
         # "fabmap1": exact FAB-MAP 1.0 kernel; "fabmap2": inverted index (same posteriors
-        # for one-image places, binary location models)
+        # for one-image places, binary location models); "lut" / "fbo": openFABMAP's
+        # look-up-table and fast bail-out approximations (fabplace.fabmap_fast)
         "variant": "fabmap1",
         "model": "chow_liu",
         "new_place": "mean_field",

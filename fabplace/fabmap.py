@@ -495,11 +495,25 @@ class FabMap:
             "n_frames": self._n_frames, "n_words": self._n_words, "n_places": self._n,
             "tree": self._tree_params,
         }
+        params.update(self._extra_header_params())
         return save_npz(path, _KIND, arrays, format_version=FORMAT_VERSION, params=params)
+
+    def _extra_header_params(self) -> dict:
+        """Subclasses (the LUT / FBO variants) add their own parameters to the header."""
+        return {}
 
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FabMap":
-        """Load a map written by :meth:`save` (results are bit-identical)."""
+        """Load a map written by :meth:`save` (results are bit-identical).
+
+        A file saved by a LUT / FBO map comes back as that class
+        (:mod:`fabplace.fabmap_fast`), so its answers do not silently change.
+        """
+        if cls is FabMap:
+            from .fabmap_fast import _header_params, load as load_variant
+
+            if _header_params(path).get("variant") is not None:
+                return load_variant(path)
         arrays, header = load_npz(
             path, _KIND, max_version=FORMAT_VERSION,
             required=("tree_parent", "tree_p", "tree_p_given_parent_present",

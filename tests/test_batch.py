@@ -222,3 +222,18 @@ def test_cli_matrix_errors_are_clean(tmp_path, small, capsys):
     assert main(["run", "--observations", str(tmp_path / "bad.npy"), "--tree", str(tmp_path / "tree.yml"),
                  "--out", str(tmp_path / "o")]) == 2
     assert "bad.npy" in capsys.readouterr().err
+
+
+@needs_fixture
+@pytest.mark.parametrize("variant", ["lut", "fbo"])
+def test_cli_variants_reproduce_openfabmap_lut_and_fbo(tmp_path, capsys, variant):
+    write_chow_liu_tree(tmp_path / "tree.yml", ChowLiuTree.from_openfabmap(np.load(FIXTURE / "tree.npy")))
+    out = tmp_path / variant
+    assert main(["run", "--observations", str(FIXTURE / "test.npy"), "--tree", str(tmp_path / "tree.yml"),
+                 "--variant", variant, "--set", "fabmap.p_obs_given_absent=0", "--out", str(out), "-q"]) == 0
+    ll = np.load(out / "log_likelihoods.npy")
+    ref = np.load(FIXTURE / f"chowliu_meanfield.{variant}.loglik.npy")
+    np.testing.assert_allclose(ll, ref, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(np.load(out / "posteriors.npy"),
+                               np.nan_to_num(np.load(FIXTURE / f"chowliu_meanfield.{variant}.prob.npy")),
+                               rtol=0, atol=1e-9)

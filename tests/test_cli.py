@@ -125,3 +125,21 @@ def test_fabmap2_variant_gives_the_same_evaluation(tmp_path):
     d2 = (out2 / "detections.csv").read_text().splitlines()
     best = lambda lines: [ln.split(",")[2] for ln in lines]  # best_frame column
     assert best(d1) == best(d2)
+
+
+def test_variant_choices_match_the_protocol():
+    from fabplace.cli import VARIANTS
+    from fabplace.evaluation import protocol
+
+    assert VARIANTS == protocol.VARIANTS
+
+
+@pytest.mark.parametrize("variant, cls_name", [("lut", "FabMapLUT"), ("fbo", "FabMapFBO"),
+                                               ("fabmap2", "FabMap2"), ("fabmap1", "FabMap")])
+def test_build_fabmap_variants(variant, cls_name):
+    from fabplace.config import resolve_config
+    from fabplace.evaluation.protocol import build_fabmap
+    from fabplace.training import load_models
+
+    fm = build_fabmap(load_models(name="bow").tree, resolve_config([f"fabmap.variant={variant}"]))
+    assert type(fm).__name__ == cls_name

@@ -24,6 +24,10 @@ from .metrics import (
 logger = logging.getLogger(__name__)
 
 
+#: FAB-MAP inference variants selectable with ``fabmap.variant`` / ``--variant``.
+VARIANTS = ("fabmap1", "fabmap2", "lut", "fbo")
+
+
 def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = None):
     """Make an empty :class:`FabMap` (or ``FabMap2``) from the ``fabmap`` section of a configuration.
 
@@ -41,8 +45,12 @@ def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = 
         cls = FabMap
     elif variant == "fabmap2":
         from ..fabmap2 import FabMap2 as cls
+    elif variant == "lut":
+        from ..fabmap_fast import FabMapLUT as cls
+    elif variant == "fbo":
+        from ..fabmap_fast import FabMapFBO as cls
     else:
-        raise ValueError(f"fabmap.variant must be 'fabmap1' or 'fabmap2', got {variant!r}")
+        raise ValueError(f"fabmap.variant must be one of {VARIANTS}, got {variant!r}")
     fm = cls(
         tree,
         p_obs_given_exists=f["p_obs_given_exists"],
