@@ -29,6 +29,7 @@ _EXPORTS = {
     "FabMap2": "fabmap2",
     "FabMapLUT": "fabmap_fast",
     "FabMapFBO": "fabmap_fast",
+    "load_map": "maps",
     "DescriptorBinarizer": "binarize",
     "DescriptorGroup": "encoder",
     "make_descriptor": "descriptors",

@@ -339,13 +339,13 @@ def cmd_run(args) -> int:
 
 
 def cmd_query(args) -> int:
-    from .fabmap import FabMap
+    from .maps import load_map
 
     beside = Path(args.map).parent / "models"
     if not args.models and (beside / "default.encoder.npz").exists():
         args.models = str(beside)  # the models `fabplace run` saved with the map
     models = _models(args)
-    fabmap = FabMap.load(args.map)
+    fabmap = load_map(args.map)
     obs = models.encoder.encode(args.image)
     match = fabmap.localize(obs.bits)
     order = np.argsort(-match.posterior[1:])[: args.top]

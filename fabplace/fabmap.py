@@ -19,7 +19,7 @@ from sklearn.utils import check_random_state
 from ._kernels.likelihood import _log_likelihood_parallel, _log_likelihood_serial
 from .chow_liu import ChowLiuTree, _check_binary
 from .exceptions import FormatError, NotFittedError
-from .io import load_npz, save_npz
+from .io import load_npz, peek_header, save_npz
 from .posterior import PlaceMatch, log_posterior, posterior
 
 logger = logging.getLogger(__name__)
@@ -506,14 +506,13 @@ class FabMap:
     def load(cls, path: str | os.PathLike) -> "FabMap":
         """Load a map written by :meth:`save` (results are bit-identical).
 
-        A file saved by a LUT / FBO map comes back as that class
-        (:mod:`fabplace.fabmap_fast`), so its answers do not silently change.
+        A file saved by a LUT / FBO map is refused (its answers would silently change):
+        load it with :func:`fabplace.maps.load_map` or ``FabMapLUT.load`` / ``FabMapFBO.load``.
         """
-        if cls is FabMap:
-            from .fabmap_fast import _header_params, load as load_variant
-
-            if _header_params(path).get("variant") is not None:
-                return load_variant(path)
+        variant = peek_header(path).get("params", {}).get("variant") if cls is FabMap else None
+        if variant is not None:
+            raise FormatError(f"{path} holds a {variant!r} map, not an exact one: load it with "
+                              "fabplace.maps.load_map(path) (or FabMapLUT.load / FabMapFBO.load)")
         arrays, header = load_npz(
             path, _KIND, max_version=FORMAT_VERSION,
             required=("tree_parent", "tree_p", "tree_p_given_parent_present",

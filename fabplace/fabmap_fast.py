@@ -23,13 +23,11 @@ one-image values).
 """
 from __future__ import annotations
 
-import json
 import logging
 import math
 import numbers
 import os
 import threading
-from pathlib import Path
 
 import numpy as np
 
@@ -42,7 +40,7 @@ from ._kernels.fast import (
 )
 from .exceptions import FormatError
 from .fabmap import _PARALLEL_MIN_PLACES, FabMap
-from .io import HEADER_KEY
+from .io import peek_header
 
 logger = logging.getLogger(__name__)
 
@@ -271,16 +269,9 @@ class _ApproxFabMap(FabMap):
 
 
 def _header_params(path) -> dict:
-    """Header params of a fabplace .npz without decompressing its arrays ({} if unreadable:
-    the full loader then reports the problem)."""
-    try:
-        with np.load(Path(path), allow_pickle=False) as data:
-            raw = data[HEADER_KEY]
-        header = json.loads(bytes(raw.astype(np.uint8)).decode("utf-8"))
-        params = header.get("params", {}) if isinstance(header, dict) else {}
-        return params if isinstance(params, dict) else {}
-    except Exception:  # noqa: BLE001 - any failure is reported by load_npz afterwards
-        return {}
+    """Header params of a fabplace .npz ({} if unreadable: the loader reports it)."""
+    params = peek_header(path).get("params", {})
+    return params if isinstance(params, dict) else {}
 
 
 # ------------------------------------------------------------------------- LUT
@@ -495,7 +486,7 @@ def load(path: str | os.PathLike) -> FabMap:
     """
     variant = _header_params(path).get("variant")
     if variant is None:
-        return FabMap.load(path)  # (FabMap.load sends variant files back here)
+        return FabMap.load(path)
     if variant not in _VARIANTS:
         raise FormatError(f"{path}: unknown FAB-MAP variant {variant!r}; known: "
                           f"{sorted(_VARIANTS)}")

@@ -364,12 +364,23 @@ def place_accuracy(map_index, ground_truth) -> float:
     Returns
     -------
     float
-        Queries without any true match are left out; NaN if none has one (same convention
-        as :func:`fabplace.evaluation.metrics.top1_accuracy`, which computes it).
+        Queries without any true match are left out; NaN if none has one (the convention
+        of :func:`fabplace.evaluation.metrics.top1_accuracy`).
     """
-    from .evaluation.metrics import top1_accuracy
-
-    return top1_accuracy(np.asarray(map_index), ground_truth)
+    gt = np.asarray(ground_truth)
+    idx = np.asarray(map_index)
+    if gt.ndim != 2 or gt.dtype.kind not in "bui":
+        raise ValueError(f"ground_truth must be a 2-D boolean matrix (n_q, N); got {gt.shape} {gt.dtype}")
+    gt = gt.astype(bool)
+    if idx.shape != (gt.shape[0],) or (idx.size and idx.dtype.kind not in "iu"):
+        raise ValueError(f"map_index must hold {gt.shape[0]} integers; got shape {idx.shape}")
+    if idx.size and idx.max() >= gt.shape[1]:
+        raise ValueError(f"map_index holds {int(idx.max())}, outside the {gt.shape[1]} map images")
+    rows = gt.any(axis=1)
+    if not rows.any():
+        return float("nan")
+    ok = (idx >= 0) & gt[np.arange(gt.shape[0]), np.clip(idx, 0, None)]
+    return float(np.count_nonzero(ok & rows)) / int(np.count_nonzero(rows))
 
 
 # --------------------------------------------------------------------------------------

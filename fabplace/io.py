@@ -69,6 +69,21 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_kwargs):
         raise
 
 
+def peek_header(path) -> dict:
+    """The JSON header of a fabplace ``.npz`` without loading its arrays.
+
+    Returns ``{}`` when the file cannot be read as one: :func:`load_npz` then reports the
+    problem properly. Used to decide which class should load a file.
+    """
+    try:
+        with np.load(Path(path), allow_pickle=False) as data:
+            raw = data[HEADER_KEY]
+        header = json.loads(bytes(raw.astype(np.uint8)).decode("utf-8"))
+        return header if isinstance(header, dict) else {}
+    except Exception:  # noqa: BLE001 - any failure is reported by load_npz afterwards
+        return {}
+
+
 def _fabplace_version() -> str:
     from . import __version__
 

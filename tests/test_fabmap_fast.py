@@ -444,8 +444,13 @@ def test_save_load_round_trip(tmp_path, cls, params):
         for k, v in params.items():
             assert getattr(back, k) == v
         np.testing.assert_array_equal(back.compare(Z), fm.compare(Z))
-    # FabMap.load also restores the variant: a saved map never silently changes its answers
-    again = FabMap.load(path)
+    # a saved map never silently changes its answers: FabMap.load refuses it, load_map
+    # restores the variant
+    with pytest.raises(FormatError, match="load_map"):
+        FabMap.load(path)
+    from fabplace.maps import load_map
+
+    again = load_map(path)
     assert type(again) is cls
     np.testing.assert_array_equal(again.compare(Z), fm.compare(Z))
     other = FabMapFBO if cls is FabMapLUT else FabMapLUT

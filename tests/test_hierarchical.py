@@ -411,3 +411,16 @@ def test_hierarchical_fabmap_input_errors(tree):
         build_cluster_fabmap(tree, Z * 2, labels)
     with pytest.raises(ValueError, match="labels"):
         build_cluster_fabmap(tree, Z, labels[:-1])
+
+
+def test_place_accuracy_equals_the_evaluation_metric():
+    from fabplace.evaluation.metrics import top1_accuracy
+    from fabplace.hierarchical import place_accuracy as acc
+
+    rng = np.random.default_rng(5)
+    gt = rng.random((40, 30)) < 0.1
+    gt[:5] = False  # queries without a true match are left out
+    idx = rng.integers(-1, 30, 40)
+    assert acc(idx, gt) == top1_accuracy(idx, gt)
+    with pytest.raises(ValueError):
+        acc(np.array([0, 31]), np.ones((2, 30), bool))
