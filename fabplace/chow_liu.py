@@ -16,7 +16,12 @@ import numpy as np
 import scipy.sparse as sp
 from sklearn.base import BaseEstimator
 
-from ._kernels.mutual_info import _mutual_information_inplace_jit
+from ._kernels.mutual_info import (
+    _mirror_upper_jit,
+    _mutual_information_inplace_jit,
+    _prim_max_forest_jit,
+    _sparse_cooccurrence_jit,
+)
 from .exceptions import FormatError, NotFittedError
 from .io import load_npz, save_npz
 
@@ -26,10 +31,11 @@ __all__ = ["ChowLiuTree", "mutual_information"]
 
 FORMAT_VERSION = 1
 _KIND = "chow_liu_tree"
-# networkx builds a Python object per candidate edge: ~15 s and ~1 GB at V = 2000.
-_NETWORKX_MAX_WORDS = 500
-# rows per float32 block of X^T X: counts stay exact (< 2**24) and the block stays small
+_MST_BACKENDS = ("auto", "dense", "networkx", "scipy")
+# elements per float32 block of X^T X: counts stay exact (< 2**24) and the block stays small
 _BLOCK_ELEMENTS = 1 << 23
+# one scatter increment costs about as much as this many multiply-adds of float32 BLAS
+_SCATTER_VS_GEMM = 100.0
 
 
 # --------------------------------------------------------------------------------------
@@ -104,19 +110,77 @@ def _check_binary(X, *, name="X", allow_sparse=False, allow_1d=False, n_words=No
     return X
 
 
+def _count_dtype(n_samples):
+    """Smallest unsigned integer type holding counts up to ``n_samples`` (memory: V^2 of it)."""
+    if n_samples <= np.iinfo(np.uint16).max:
+        return np.uint16
+    if n_samples <= np.iinfo(np.uint32).max:
+        return np.uint32
+    return np.uint64
+
+
+def _cooccurrence_counts(X):
+    """Exact pair counts of a binary matrix.
+
+    Parameters
+    ----------
+    X : ndarray of uint8 or scipy.sparse.csr_matrix (canonical, uint8 data), shape (n, V)
+
+    Returns
+    -------
+    C : ndarray of unsigned int, shape (V, V)
+        Symmetric, ``C[a, b]`` = #rows with a and b both 1, zero diagonal; uint16 when
+        n < 65536 (200 MB at V = 10000).
+    n1 : ndarray of float64, shape (V,)
+        #rows with each word 1.
+
+    Notes
+    -----
+    Sparse rows (the usual few-percent bag-of-words density) go through a scatter kernel
+    costing sum_rows nnz^2 / 2; dense data through float32 BLAS on column blocks of the upper
+    triangle (exact for block counts < 2**24), never holding a float V x V product.
+    """
+    n, V = X.shape
+    C = np.zeros((V, V), dtype=_count_dtype(n))
+    if sp.issparse(X):
+        Xs = X
+        n1 = np.bincount(Xs.indices, minlength=V).astype(np.float64)
+        nnz_rows = np.diff(Xs.indptr).astype(np.float64)
+    else:
+        n1 = np.count_nonzero(X, axis=0).astype(np.float64)
+        nnz_rows = np.count_nonzero(X, axis=1).astype(np.float64) if n else np.zeros(0)
+        Xs = None
+    if n == 0 or V == 0:
+        return C, n1
+    scatter_cost = float(np.sum(nnz_rows * (nnz_rows - 1.0))) / 2.0
+    gemm_cost = float(n) * V * V / 2.0
+    if scatter_cost * _SCATTER_VS_GEMM < gemm_cost:
+        if Xs is None:
+            Xs = sp.csr_matrix(X)
+        _sparse_cooccurrence_jit(Xs.indptr.astype(np.int64, copy=False),
+                                 Xs.indices.astype(np.int64, copy=False), C)
+    else:
+        rows = max(1, min(1 << 23, _BLOCK_ELEMENTS // max(V, 1)))  # float32-exact counts
+        cols = max(1, _BLOCK_ELEMENTS // max(V, 1))
+        for r0 in range(0, n, rows):
+            B = X[r0:r0 + rows]
+            B = (B.toarray() if sp.issparse(B) else B).astype(np.float32)
+            for c0 in range(0, V, cols):
+                c1 = min(V, c0 + cols)
+                # only rows < c1 of this column block hold upper-triangle entries
+                block = B[:, :c1].T @ B[:, c0:c1]
+                C[:c1, c0:c1] += block.astype(C.dtype)
+    _mirror_upper_jit(C)  # the lower triangle is overwritten from the upper one
+    np.fill_diagonal(C, 0)
+    return C, n1
+
+
 def _cooccurrence(X):
     """Return (C, n1): C (V, V) float64 with C[a, b] = #rows with a and b both 1; n1 = diag."""
-    n, V = X.shape
-    if sp.issparse(X):
-        Xf = X.astype(np.float64)
-        C = np.ascontiguousarray((Xf.T @ Xf).toarray(), dtype=np.float64)
-    else:
-        C = np.zeros((V, V), dtype=np.float64)
-        block = max(1, min(4096, _BLOCK_ELEMENTS // max(V, 1)))
-        for start in range(0, n, block):
-            B = X[start:start + block].astype(np.float32)
-            C += B.T @ B  # float32 GEMM is exact for counts < 2**24
-    n1 = np.diagonal(C).copy()
+    counts, n1 = _cooccurrence_counts(X)
+    C = counts.astype(np.float64)
+    del counts
+    np.fill_diagonal(C, n1)
     return C, n1
 
 
@@ -153,22 +217,6 @@ def mutual_information(X) -> np.ndarray:
     return _mi_from_counts(C, n1, n)
 
 
-def _edge_cooccurrence(X, child, parent):
-    """#rows where both child[k] and parent[k] are 1, for each k."""
-    if child.size == 0:
-        return np.zeros(0, dtype=np.float64)
-    if sp.issparse(X):
-        Xc = X.tocsc()
-        both = Xc[:, child].multiply(Xc[:, parent])
-        return np.asarray(both.sum(axis=0), dtype=np.float64).ravel()
-    out = np.empty(child.size, dtype=np.float64)
-    step = max(1, _BLOCK_ELEMENTS // max(X.shape[0], 1))
-    for s in range(0, child.size, step):
-        c, p = child[s:s + step], parent[s:s + step]
-        out[s:s + step] = np.count_nonzero(X[:, c] & X[:, p], axis=0)
-    return out
-
-
 # --------------------------------------------------------------------------------------
 # spanning forest
 def _spanning_forest_networkx(MI, threshold):
@@ -185,20 +233,50 @@ def _spanning_forest_networkx(MI, threshold):
 
 
 def _spanning_forest_scipy(MI, threshold):
+    """scipy's Kruskal on (max MI + 1e-9) - MI (``MI`` is only read)."""
     from scipy.sparse.csgraph import minimum_spanning_tree
 
+    V = MI.shape[0]
     # scipy reads 0 as "no edge": shift so every kept pair has a positive weight
     offset = float(MI.max()) + 1e-9
-    W = np.triu(offset - MI, 1)
-    if threshold > 0:
-        W[np.triu(MI < threshold, 1)] = 0.0
-    # pass CSR, not the dense array: scipy's dense path masks values within 1e-8 of 0
-    # (np.ma.masked_values), which would silently drop the highest-MI edges (weight ~1e-9)
-    T = minimum_spanning_tree(sp.csr_matrix(W)).tocoo()
+    # CSR of the strict upper triangle built row block by row block (no dense V x V
+    # temporaries); pass CSR, not a dense array: scipy's dense path masks values within 1e-8
+    # of 0 (np.ma.masked_values), which would silently drop the highest-MI edges (~1e-9)
+    indptr = np.zeros(V + 1, dtype=np.int64)
+    data, indices = [], []
+    step = max(1, _BLOCK_ELEMENTS // max(V, 1))
+    for r0 in range(0, V, step):
+        r1 = min(V, r0 + step)
+        blk = MI[r0:r1]
+        keep = np.triu(np.ones(blk.shape, dtype=bool), r0 + 1)
+        if threshold > 0:
+            keep &= blk >= threshold
+        r, c = np.nonzero(keep)
+        data.append(offset - blk[r, c])
+        indices.append(c.astype(np.int32))
+        indptr[r0 + 1:r1 + 1] = np.cumsum(np.bincount(r, minlength=r1 - r0))
+        indptr[r0 + 1:r1 + 1] += indptr[r0]
+    W = sp.csr_matrix((np.concatenate(data), np.concatenate(indices), indptr), shape=(V, V))
+    del data, indices
+    T = minimum_spanning_tree(W, overwrite=True).tocoo()
     a = np.minimum(T.row, T.col).astype(np.int64)
     b = np.maximum(T.row, T.col).astype(np.int64)
     edges = np.stack([a, b], axis=1)
     return edges[np.lexsort((edges[:, 1], edges[:, 0]))]
+
+
+def _spanning_forest_dense(counts, n1, n_samples, threshold):
+    """Prim's algorithm on the count matrix (numba); returns (edges, weights), edges sorted."""
+    V = counts.shape[0]
+    link = np.empty(V, dtype=np.int64)
+    link_mi = np.empty(V, dtype=np.float64)
+    _prim_max_forest_jit(counts, np.ascontiguousarray(n1, dtype=np.float64), float(n_samples),
+                         float(threshold), link, link_mi)
+    child = np.flatnonzero(link >= 0)
+    edges = np.stack([np.minimum(child, link[child]), np.maximum(child, link[child])], axis=1)
+    weights = link_mi[child]
+    rank = np.lexsort((edges[:, 1], edges[:, 0]))
+    return edges[rank].astype(np.int64).reshape(-1, 2), weights[rank]
 
 
 def _orient(V, edges, edge_weight):
@@ -299,10 +377,17 @@ class ChowLiuTree(BaseEstimator):
     info_threshold : float, default=0.0
         Word pairs with mutual information strictly below this are not candidate edges
         (openFABMAP's ``LowerInfoBound``, e.g. 0.0005). Above 0 the result may be a forest.
-    mst_backend : {"auto", "networkx", "scipy"}, default="auto"
-        "networkx": ``networkx.maximum_spanning_tree`` (Kruskal) on the complete graph;
-        "scipy": ``scipy.sparse.csgraph.minimum_spanning_tree`` on (max MI + 1e-9) - MI;
-        "auto": networkx for V <= 500, else scipy (networkx takes ~9 s at V = 1500, scipy 0.5 s). Ties may be broken differently.
+    mst_backend : {"auto", "dense", "networkx", "scipy"}, default="auto"
+        "dense": Prim's algorithm in a numba kernel on the co-occurrence counts, each pair's MI
+        computed once on the fly; O(V^2) time, memory one V x V integer matrix (uint16 when
+        N < 65536: 200 MB at V = 10000) and no V x V float or edge list. Edges are ordered by
+        (MI descending, endpoint pair ascending), the order networkx's Kruskal uses, so the
+        tree equals the "networkx" one exactly, ties included.
+        "networkx": ``networkx.maximum_spanning_tree`` (Kruskal) on the complete graph
+        (a Python object per pair: use for small V only);
+        "scipy": ``scipy.sparse.csgraph.minimum_spanning_tree`` on (max MI + 1e-9) - MI
+        (needs the dense MI matrix and an edge list; ties may be broken differently);
+        "auto": "dense".
 
     Attributes
     ----------
@@ -346,8 +431,8 @@ class ChowLiuTree(BaseEstimator):
         if isinstance(thr, bool) or not isinstance(thr, (int, float, np.floating, np.integer)) \
                 or not np.isfinite(thr) or thr < 0:
             raise ValueError(f"info_threshold must be a finite float >= 0, got {thr!r}")
-        if self.mst_backend not in ("auto", "networkx", "scipy"):
-            raise ValueError(f"mst_backend must be 'auto', 'networkx' or 'scipy', got "
+        if self.mst_backend not in _MST_BACKENDS:
+            raise ValueError(f"mst_backend must be one of {_MST_BACKENDS}, got "
                              f"{self.mst_backend!r}")
 
     def fit(self, X, y=None) -> "ChowLiuTree":
@@ -371,26 +456,32 @@ class ChowLiuTree(BaseEstimator):
         if V < 2:
             raise ValueError(f"X has {V} column(s); a Chow-Liu tree needs at least 2 words")
         t0 = time.perf_counter()
-        C, n1 = _cooccurrence(X)
-        MI = _mi_from_counts(C, n1, n)  # C is overwritten
-        backend = self.mst_backend
-        if backend == "auto":
-            backend = "networkx" if V <= _NETWORKX_MAX_WORDS else "scipy"
+        counts, n1 = _cooccurrence_counts(X)
+        backend = "dense" if self.mst_backend == "auto" else self.mst_backend
         thr = float(self.info_threshold)
-        if backend == "networkx":
-            edges = _spanning_forest_networkx(MI, thr)
+        if backend == "dense":
+            edges, weights = _spanning_forest_dense(counts, n1, n, thr)
         else:
-            edges = _spanning_forest_scipy(MI, thr)
-        weights = MI[edges[:, 0], edges[:, 1]] if len(edges) else np.zeros(0)
+            MI = _mi_from_counts(counts.astype(np.float64), n1, n)  # reads the upper triangle
+            if backend == "networkx":
+                edges = _spanning_forest_networkx(MI, thr)
+            else:
+                edges = _spanning_forest_scipy(MI, thr)
+            weights = MI[edges[:, 0], edges[:, 1]]
+            del MI
         parent, order = _orient(V, edges, weights)
         child = np.flatnonzero(parent >= 0)
         par = parent[child]
         edge_mi = np.zeros(V, dtype=np.float64)
-        edge_mi[child] = MI[child, par]
-        del MI, C
+        if child.size:
+            # weight of the undirected edge {child, parent} from the sorted edge list
+            keys = edges[:, 0] * V + edges[:, 1]
+            q = np.minimum(child, par) * V + np.maximum(child, par)
+            edge_mi[child] = weights[np.searchsorted(keys, q)]
+        n11 = counts[child, par].astype(np.float64)
+        del counts
 
         eps = float(self.smoothing_eps)
-        n11 = _edge_cooccurrence(X, child, par)
         p = _smoothed(n1, float(n), eps)
         c1 = p.copy()
         c0 = p.copy()

@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
+import scipy.sparse as sp
 from sklearn.base import BaseEstimator
 from sklearn.utils import check_random_state
 
@@ -34,10 +35,20 @@ __all__ = ["Vocabulary"]
 FORMAT_KIND = "vocabulary"
 FORMAT_VERSION = 1
 _METRICS = ("auto", "euclidean", "hamming")
+_ALGORITHMS = ("minibatch", "hierarchical")
+# Lloyd rounds of one hierarchical node stop when the inertia improves by less than this.
+_LLOYD_TOL = 1e-4
 # Above this many (descriptor, word) pairs the parallel Hamming kernel is worth its threads.
 _PARALLEL_MIN_PAIRS = 2_000_000
-# Rows per chunk in Euclidean quantisation: keeps the (chunk, K) float64 block near 32 MB.
+# Rows per chunk of the float64 search and of training assignments: (chunk, K) blocks of
+# 2**22 elements (32 MB in float64).
 _CHUNK_ELEMENTS = 1 << 22
+# The same for the float32 search (a (chunk, K) block near 8 MB stays in cache better).
+_CHUNK_ELEMENTS_F32 = 1 << 21
+# Above this magnitude float32 products could overflow: quantise in float64 instead.
+_F32_SAFE_MAX = 1e15
+# Absolute error of float32 products that underflow (smallest normal float32 is ~1.2e-38).
+_F32_TINY = 1e-37
 
 
 # ----------------------------------------------------------------------------- helpers
@@ -183,6 +194,204 @@ def _check_int_param(name: str, value, low: int) -> int:
     return int(value)
 
 
+# ----------------------------------------------------------------------------- k-means tree
+def _assign_f32(x: np.ndarray, centres: np.ndarray, x2: np.ndarray):
+    """Nearest centre by float32 BLAS (training only; quantisation uses the exact search).
+
+    Returns labels (int64) and squared distances (float64, clipped at 0).
+    """
+    k, d = centres.shape
+    c64 = centres.astype(np.float64)
+    aug = np.empty((k, d + 1), dtype=np.float32)
+    aug[:, :d] = -c64
+    aug[:, d] = 0.5 * np.einsum("ij,ij->i", c64, c64)
+    n = x.shape[0]
+    labels = np.empty(n, dtype=np.int64)
+    dist = np.empty(n, dtype=np.float64)
+    chunk = max(1, _CHUNK_ELEMENTS // max(k, 1))
+    buf = np.empty((min(chunk, n), d + 1), dtype=np.float32)
+    buf[:, d] = 1.0
+    for s in range(0, n, chunk):
+        m = min(chunk, n - s)
+        buf[:m, :d] = x[s:s + m]
+        h = buf[:m] @ aug.T
+        lab = np.argmin(h, axis=1)
+        labels[s:s + m] = lab
+        dist[s:s + m] = x2[s:s + m] + 2.0 * h[np.arange(m), lab]
+    np.maximum(dist, 0.0, out=dist)
+    return labels, dist
+
+
+def _centroids(x: np.ndarray, labels: np.ndarray, k: int, old: np.ndarray) -> np.ndarray:
+    """Mean of each cluster (float64 sums in a fixed order: deterministic); empty keep ``old``."""
+    n = x.shape[0]
+    sums = np.zeros((k, x.shape[1]), dtype=np.float64)
+    step = 65536  # float64 copies of x one block at a time
+    for s in range(0, n, step):
+        lab = labels[s:s + step]
+        m = lab.shape[0]
+        onehot = sp.csr_matrix((np.ones(m), (lab, np.arange(m))), shape=(k, m))
+        sums += onehot @ np.asarray(x[s:s + step], dtype=np.float64)
+    counts = np.bincount(labels, minlength=k)
+    out = old.astype(np.float64)
+    nz = counts > 0
+    out[nz] = sums[nz] / counts[nz, None]
+    return out.astype(np.float32)
+
+
+def _lloyd(x, x2, init, max_iter):
+    """Lloyd's k-means from ``init`` (float32 (k, D)); empty clusters re-seeded farthest-first.
+
+    Returns centres, labels, inertia, rounds.
+    """
+    centres = np.array(init, dtype=np.float32, copy=True)
+    k = centres.shape[0]
+    prev = np.inf
+    n_iter = 0
+    for n_iter in range(1, max_iter + 1):
+        labels, dist = _assign_f32(x, centres, x2)
+        inertia = float(dist.sum())
+        sizes = np.bincount(labels, minlength=k)
+        empty = np.flatnonzero(sizes == 0)
+        moved = 0
+        if empty.size:
+            order = np.argsort(-dist, kind="stable")
+            for j, p in zip(empty, order):
+                if dist[p] <= 0:
+                    break  # only points sitting on a centre are left (duplicates)
+                centres[j] = x[p]
+                labels[p] = j
+                dist[p] = 0.0
+                moved += 1
+        if np.isfinite(prev) and prev - inertia <= _LLOYD_TOL * prev and not moved:
+            return centres, labels, inertia, n_iter  # labels belong to these centres
+        prev = inertia
+        centres = _centroids(x, labels, k, centres)
+    labels, dist = _assign_f32(x, centres, x2)
+    return centres, labels, float(dist.sum()), n_iter
+
+
+def _kmeanspp(x: np.ndarray, x2: np.ndarray, k: int, rng) -> np.ndarray:
+    """Greedy k-means++ seeding (Arthur & Vassilvitskii 2007; scikit-learn's variant with
+    2 + ln k candidates per centre, keeping the one that lowers the potential most).
+
+    float32 BLAS distances, no per-call validation: scikit-learn's ``kmeans_plusplus``
+    upcasts float32 data block by block and dominated the k-means tree's run time.
+    Returns the indices of the chosen points (int64, shape (k,)).
+    """
+    n = x.shape[0]
+    trials = 2 + int(np.log(k))
+    chosen = np.empty(k, dtype=np.int64)
+    chosen[0] = rng.randint(n)
+
+    x2f = x2.astype(np.float32)
+
+    def sqdist(idx):  # (len(idx), n) squared distances, clipped at 0
+        d = x[idx] @ x.T
+        d *= -2.0
+        d += x2f[None, :]
+        d += x2f[idx][:, None]
+        return np.maximum(d, 0.0, out=d)
+
+    closest = sqdist(chosen[:1])[0].astype(np.float64)
+    for c in range(1, k):
+        cum = np.cumsum(closest)
+        pot = cum[-1]
+        if pot > 0:
+            cand = np.searchsorted(cum, rng.random_sample(trials) * pot, side="right")
+            cand = np.minimum(cand, n - 1)
+        else:  # every point already sits on a centre: any choice is as good
+            cand = rng.randint(n, size=trials)
+        d = sqdist(cand).astype(np.float64)
+        np.minimum(d, closest[None, :], out=d)
+        b = int(np.argmin(d.sum(axis=1)))
+        chosen[c] = cand[b]
+        closest = d[b]
+    return chosen
+
+
+def _kmeans_node(x, k, max_iter, n_init, init_size, rng):
+    """Best of ``n_init`` seeded k-means++ + Lloyd runs on ``x`` (float32 (n, D), n > k)."""
+    x2 = np.einsum("ij,ij->i", x, x, dtype=np.float64)
+    n = x.shape[0]
+    best = None
+    for _ in range(n_init):
+        if n > init_size:
+            sub = np.sort(rng.choice(n, size=init_size, replace=False))
+            init = x[sub[_kmeanspp(x[sub], x2[sub], k, rng)]]
+        else:
+            init = x[_kmeanspp(x, x2, k, rng)]
+        run = _lloyd(x, x2, init, max_iter)
+        if best is None or run[2] < best[2]:
+            best = run
+    return best
+
+
+def _share_words(k: int, sizes: np.ndarray) -> np.ndarray:
+    """Split ``k`` words among cells in proportion to ``sizes``: >= 1 per non-empty cell,
+    never more than a cell's points, sum exactly ``k`` (largest remainder, ties to the
+    lowest cell). Needs #non-empty cells <= k <= sizes.sum()."""
+    sizes = np.asarray(sizes, dtype=np.int64)
+    ideal = k * sizes / sizes.sum()
+    share = np.minimum(np.maximum(np.floor(ideal).astype(np.int64), (sizes > 0).astype(np.int64)),
+                       sizes)
+    while share.sum() < k:
+        room = np.flatnonzero(share < sizes)
+        pick = room[np.argsort(-(ideal[room] - share[room]), kind="stable")]
+        need = k - int(share.sum())
+        share[pick[:need]] += 1
+    while share.sum() > k:
+        over = np.flatnonzero(share > 1)
+        pick = over[np.argsort(-(share[over] - ideal[over]), kind="stable")]
+        extra = int(share.sum()) - k
+        share[pick[:extra]] -= 1
+    return share
+
+
+def _fit_hierarchical(x, k, branching, max_iter, n_init, batch_size, rng):
+    """k-means tree: returns (words float32 (k, D), inertia to the nearest word, max rounds)."""
+    init_size = 3 * batch_size
+    # levels of the tree: branching^levels >= k; the last level is a flat k-means of the
+    # cell's share of words (which may exceed ``branching`` when cells are uneven)
+    levels = 1
+    while branching ** levels < k:
+        levels += 1
+    words = []
+    rounds = 0
+    # explicit stack, children pushed in reverse so cells are handled in label order
+    stack = [(np.arange(x.shape[0]), k, 1)]
+    while stack:
+        idx, kn, level = stack.pop()
+        pts = x if idx.shape[0] == x.shape[0] else x[idx]  # the root needs no copy
+        if kn >= pts.shape[0]:
+            words.append(pts[:kn])
+            continue
+        if kn == 1:
+            words.append(pts.mean(axis=0, dtype=np.float64)[None].astype(np.float32))
+            continue
+        kc = kn if (level >= levels or kn <= branching) else branching
+        centres, labels, _, n_iter = _kmeans_node(
+            pts, kc, max_iter, n_init, max(init_size, 3 * kc), rng
+        )
+        rounds = max(rounds, n_iter)
+        if kc == kn:
+            words.append(centres)
+            continue
+        share = _share_words(kn, np.bincount(labels, minlength=kc))
+        for c in range(kc - 1, -1, -1):
+            if share[c]:
+                stack.append((idx[labels == c], int(share[c]), level + 1))
+    words = np.ascontiguousarray(np.concatenate(words, axis=0), dtype=np.float32)
+    # inertia against the exact nearest word (a point may end nearer a word of another cell)
+    labels = _euclidean_nearest(x, words)
+    inertia = 0.0
+    for s in range(0, x.shape[0], 65536):
+        diff = x[s:s + 65536].astype(np.float64) - words[labels[s:s + 65536]]
+        inertia += float(np.einsum("ij,ij->", diff, diff))
+    logger.debug("k-means tree: %d words, branching %d, inertia %.6g", k, branching, inertia)
+    return words, inertia, rounds
+
+
 # ----------------------------------------------------------------------------- estimator
 class Vocabulary(BaseEstimator):
     """Visual vocabulary of ``n_words`` words over local descriptors.
@@ -197,12 +406,30 @@ class Vocabulary(BaseEstimator):
     max_descriptors : int, default 200_000
         Training descriptors beyond this are subsampled (without replacement, seeded).
     batch_size : int, default 4096
-        Mini-batch size of ``MiniBatchKMeans`` (euclidean only).
+        Mini-batch size of ``MiniBatchKMeans`` (euclidean only). ``"hierarchical"``: each
+        node's k-means++ seeding uses at most ``3 * batch_size`` of its points.
     max_iter : int, default 100
         Maximum iterations (epochs for ``MiniBatchKMeans``, assign/update rounds for
-        k-majority).
+        k-majority, Lloyd rounds per node for ``"hierarchical"``).
     n_init : int, default 3
-        Number of seeded initialisations; the one with the lowest inertia is kept.
+        Number of seeded initialisations; the one with the lowest inertia is kept (for
+        ``"hierarchical"``: at every node of the tree).
+    algorithm : {"minibatch", "hierarchical"}, default "minibatch"
+        Euclidean clustering. ``"minibatch"``: scikit-learn's ``MiniBatchKMeans`` over all
+        ``n_words`` centres. ``"hierarchical"``: a k-means tree (Nister & Stewenius 2006):
+        seeded k-means++ and Lloyd rounds into ``branching`` cells, the words shared among
+        the cells in proportion to their sizes, then k-means inside each cell for its share
+        (for ceil(log_branching(n_words)) levels); the words are the leaves. Each point is
+        compared with about ``2 sqrt(n_words)`` centres instead of ``n_words``: 10k words
+        from 1M SIFT-like descriptors took 3-5 minutes on 2 cores
+        (benchmarks/bench_training.py). Flat k-means reaches a lower distortion when it
+        converges; ``MiniBatchKMeans`` with the default batch size does not at 10k words
+        (a batch smaller than ``n_words``), where the tree was both much faster and lower
+        in distortion. Quantisation is the exact nearest word either way. Binary
+        descriptors always use k-majority.
+    branching : int or None, default None
+        Branching factor of ``"hierarchical"`` (>= 2); ``None`` = ceil(sqrt(n_words)), i.e.
+        two levels.
     random_state : int, RandomState or None, default None
         Seed for subsampling and initialisation; the same seed and data give the same
         words.
@@ -241,6 +468,8 @@ class Vocabulary(BaseEstimator):
         batch_size: int = 4096,
         max_iter: int = 100,
         n_init: int = 3,
+        algorithm: str = "minibatch",
+        branching: int | None = None,
         random_state=None,
     ):
         self.n_words = n_words
@@ -249,6 +478,8 @@ class Vocabulary(BaseEstimator):
         self.batch_size = batch_size
         self.max_iter = max_iter
         self.n_init = n_init
+        self.algorithm = algorithm
+        self.branching = branching
         self.random_state = random_state
 
     # ------------------------------------------------------------------ fitting
@@ -281,6 +512,11 @@ class Vocabulary(BaseEstimator):
         n_init = _check_int_param("n_init", self.n_init, 1)
         if self.metric not in _METRICS:
             raise ValueError(f"metric must be one of {_METRICS}; got {self.metric!r}")
+        if self.algorithm not in _ALGORITHMS:
+            raise ValueError(f"algorithm must be one of {_ALGORITHMS}; got {self.algorithm!r}")
+        branching = None
+        if self.branching is not None:
+            branching = _check_int_param("branching", self.branching, 2)
         if max_desc < k:
             raise ValueError(
                 f"max_descriptors ({max_desc}) must be >= n_words ({k}): cannot fit more "
@@ -292,6 +528,11 @@ class Vocabulary(BaseEstimator):
         dtype = arrays[0].dtype
         metric = _metric_for_dtype(dtype) if self.metric == "auto" else self.metric
         _check_dtype_for_metric(dtype, metric)
+        if metric == "hamming" and self.algorithm != "minibatch":
+            raise ValueError(
+                f"algorithm={self.algorithm!r} is for the euclidean metric; binary "
+                "descriptors are clustered by k-majority (leave algorithm='minibatch')"
+            )
         d = arrays[0].shape[1]
         n_total = sum(a.shape[0] for a in arrays)
         if n_total < k:
@@ -305,7 +546,13 @@ class Vocabulary(BaseEstimator):
             "fitting %d-word %s vocabulary on %d of %d descriptors (D=%d)",
             k, metric, x.shape[0], n_total, d,
         )
-        if metric == "euclidean":
+        if metric == "euclidean" and self.algorithm == "hierarchical":
+            if branching is None:
+                branching = max(2, int(np.ceil(np.sqrt(k))))
+            words, inertia, n_iter = _fit_hierarchical(
+                x, k, branching, max_iter, n_init, batch_size, rng
+            )
+        elif metric == "euclidean":
             words, inertia, n_iter = self._fit_kmeans(x, k, batch_size, max_iter, n_init, rng)
         else:
             words, inertia, n_iter = self._fit_kmajority(x, k, max_iter, n_init, rng)
@@ -672,6 +919,63 @@ class Vocabulary(BaseEstimator):
 
 def _euclidean_nearest(x: np.ndarray, words: np.ndarray) -> np.ndarray:
     """Exact nearest row of ``words`` (squared Euclidean, ties -> lowest index).
+
+    Ranks words by h = |b|^2 / 2 - a.b with one float32 BLAS product per chunk (twice the
+    float64 throughput, half the memory traffic), then recomputes exactly, from the float64
+    differences, every row whose best and runner-up are closer than a rigorous bound on the
+    float32 rounding error, so the result is exactly a brute-force float64 ``argmin``.
+    Inputs too large for float32 go through :func:`_euclidean_nearest_f64`.
+    """
+    n, d = x.shape
+    out = np.empty(n, dtype=np.int64)
+    if n == 0:
+        return out
+    w64 = np.asarray(words, dtype=np.float64)
+    k = w64.shape[0]
+    xmax_abs = float(np.abs(x).max()) if x.size else 0.0
+    if max(float(np.abs(w64).max()), xmax_abs) > _F32_SAFE_MAX:
+        return _euclidean_nearest_f64(x, w64)
+    w2h64 = 0.5 * np.einsum("ij,ij->i", w64, w64)
+    w2h = w2h64.astype(np.float32)
+    wneg = (-w64).astype(np.float32)
+    wnorm_max = float(np.sqrt(2.0 * w2h64.max()))
+    w2h_max = float(w2h64.max())
+    u32 = float(np.finfo(np.float32).eps) / 2.0  # unit roundoff
+    gamma = (d + 1) * u32 / (1.0 - (d + 1) * u32)
+    chunk = max(1, _CHUNK_ELEMENTS_F32 // max(k, 1))
+    for start in range(0, n, chunk):
+        a = x[start:start + chunk]
+        m = a.shape[0]
+        rows = np.arange(m)
+        h = np.asarray(a, dtype=np.float32) @ wneg.T  # (m, K)
+        h += w2h
+        best = np.argmin(h, axis=1)
+        hmin = h[rows, best]
+        h[rows, best] = np.inf
+        runner_up = h.min(axis=1) if k > 1 else np.full(m, np.inf, dtype=np.float32)
+        h[rows, best] = hmin
+        anorm = np.sqrt(np.einsum("ij,ij->i", a, a, dtype=np.float64))
+        # |h_computed - h| <= gamma_D |a| |b| (the float32 dot product, any summation order)
+        #   + 2 u |a| |b| (rounding a and b to float32) + u |b|^2 / 2 (rounding the bias)
+        #   + u |h| (the sum's rounding), plus an underflow term; the float64 reference
+        # itself is off by up to ~D 2^-53 (|a|^2 + |b|^2), added too.
+        ab = anorm * wnorm_max
+        err = (gamma + 3.0 * u32) * (ab + w2h_max) + u32 * (ab + w2h_max)
+        err += (d + 2) * 2.3e-16 * (anorm * anorm + 2.0 * w2h_max)
+        err += _F32_TINY * (d + 1) * (1.0 + wnorm_max)
+        tol = 4.0 * err  # twice the bound for each of the two compared values
+        hmin64 = hmin.astype(np.float64)
+        for r in np.flatnonzero(runner_up.astype(np.float64) - hmin64 <= tol):
+            cand = np.flatnonzero(h[r].astype(np.float64) <= hmin64[r] + tol[r])  # ascending
+            diff = np.asarray(a[r], dtype=np.float64)[None, :] - w64[cand]
+            exact = np.sum(diff * diff, axis=1)
+            best[r] = cand[int(np.argmin(exact))]
+        out[start:start + m] = best
+    return out
+
+
+def _euclidean_nearest_f64(x: np.ndarray, words: np.ndarray) -> np.ndarray:
+    """Float64 version of :func:`_euclidean_nearest` for values too large for float32.
 
     Uses ``|a|^2 - 2 a.b + |b|^2`` in float64 (one BLAS product per chunk), then
     recomputes rows whose best and runner-up are within rounding error directly from
