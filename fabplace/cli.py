@@ -181,11 +181,15 @@ def cmd_vocab(args) -> int:
     from .progress import progress_bar
     from .vocabulary import Vocabulary
 
+    if args.algorithm == "hierarchical" and args.extractor == "orb":
+        raise SystemExit("fabplace vocab: --algorithm hierarchical is for SIFT (float) descriptors; ORB "
+                         "vocabularies use k-majority clustering in Hamming space")
     images = _training_images(args.images, args.frames)
     ext = make_extractor(args.extractor)
     descs = [ext.extract(read_image(p)).descriptors for p in progress_bar(images, enabled=not args.quiet, desc="features")]
     t0 = time.perf_counter()
-    vocab = Vocabulary(args.n_words, random_state=args.seed).fit([d for d in descs if len(d)])
+    vocab = Vocabulary(args.n_words, algorithm=args.algorithm, random_state=args.seed).fit(
+        [d for d in descs if len(d)])
     path = ObservationEncoder(ext, vocab).save(args.out)
     print(f"{args.n_words}-word {ext.name} vocabulary from {len(images)} images in "
           f"{time.perf_counter() - t0:.1f} s; wrote {path}")
@@ -640,6 +644,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
     p.add_argument("--extractor", choices=["sift", "orb"], default="sift")
     p.add_argument("--n-words", type=int, default=1500)
+    p.add_argument("--algorithm", choices=["minibatch", "hierarchical"], default="minibatch",
+                   help="SIFT vocabularies: MiniBatchKMeans (default) or a k-means tree, much faster for "
+                        "thousands of words (1M descriptors -> 10k words in about 4 min)")
     p.add_argument("--seed", type=int, default=0)
     _add_common(p)
     p.set_defaults(func=cmd_vocab)

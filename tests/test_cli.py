@@ -3,6 +3,7 @@ import json
 from importlib import resources
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from fabplace.cli import build_parser, main
@@ -143,3 +144,16 @@ def test_build_fabmap_variants(variant, cls_name):
 
     fm = build_fabmap(load_models(name="bow").tree, resolve_config([f"fabmap.variant={variant}"]))
     assert type(fm).__name__ == cls_name
+
+
+def test_vocab_command_with_the_hierarchical_algorithm(tmp_path, capsys):
+    from fabplace.encoder import ObservationEncoder
+
+    out = tmp_path / "v.encoder.npz"
+    assert main(["vocab", str(DEMO / "images"), "--frames", "0:6", "--n-words", "40",
+                 "--algorithm", "hierarchical", "--out", str(out), "-q"]) == 0
+    enc = ObservationEncoder.load(out)
+    assert enc.vocabulary.n_words_ == 40 and np.isfinite(enc.vocabulary.words_).all()
+    with pytest.raises(SystemExit, match="hierarchical is for SIFT"):
+        main(["vocab", str(DEMO / "images"), "--extractor", "orb", "--algorithm", "hierarchical",
+              "--out", str(out)])
