@@ -702,6 +702,9 @@ def main(argv=None) -> int:
 
     try:
         return int(args.func(args) or 0)
-    except FabplaceError as exc:
+    except (FabplaceError, ValueError) as exc:
+        # bad input (files, parameters) is reported in one line; -vv shows the traceback
+        if args.verbose > 1:
+            raise
         print(f"fabplace {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -157,3 +157,10 @@ def test_vocab_command_with_the_hierarchical_algorithm(tmp_path, capsys):
     with pytest.raises(SystemExit, match="hierarchical is for SIFT"):
         main(["vocab", str(DEMO / "images"), "--extractor", "orb", "--algorithm", "hierarchical",
               "--out", str(out)])
+
+
+def test_bad_parameters_are_one_line_errors(tmp_path, capsys):
+    assert main(["compact", str(DEMO), "--n-clusters", "500", "--descriptor", "hog",
+                 "--out", str(tmp_path / "x"), "-q"]) == 2
+    err = capsys.readouterr().err
+    assert "n_clusters must be in [1, 24]" in err and "Traceback" not in err
