@@ -21,7 +21,13 @@ import numpy as np
 from scipy.special import logsumexp
 from sklearn.utils import check_random_state
 
-from ._kernels.inverted import _accumulate_jit, _top_untouched_jit
+from ._kernels.inverted import (
+    _accumulate_jit,
+    _count_visits_jit,
+    _dense_scores_jit,
+    _top_k_lse_jit,
+    _top_untouched_jit,
+)
 from .chow_liu import ChowLiuTree, _check_binary
 from .exceptions import FormatError, NotFittedError
 from .io import load_npz, save_npz
@@ -40,6 +46,9 @@ __all__ = ["FabMap2"]
 # untouched mass = S_all * (1 - r), r = touched defaults / all defaults; above this r the
 # subtraction loses too many digits and the untouched defaults are summed explicitly
 _CANCEL_RATIO = 1.0 - 1e-3
+# A query that would visit at least n_places / 2 postings (common words) scores every place
+# directly instead of tracking the touched ones; below this many places it does not matter.
+_DENSE_MIN_PLACES = 4096
 
 FORMAT_VERSION = 1
 _KIND = "fabmap2_map"
@@ -244,6 +253,12 @@ class _InvertedIndex:
         Returns (ids int64, scores, visited, top (ids, scores) or None, lse or None).
         """
         words = np.flatnonzero(zrow)
+        if self.n >= _DENSE_MIN_PLACES:
+            est = _count_visits_jit(words, zrow, self.start, self.count, self.child_indptr,
+                                    self.child_indices)
+            if est >= self.n // 2:
+                with self.lock:
+                    return self._query_dense(words, zrow, k, norm, int(est))
         with self.lock:
             n_t, visited = _accumulate_jit(
                 words, zrow, self.kparent, self.start, self.count, self.pool,
@@ -257,6 +272,22 @@ class _InvertedIndex:
             finally:
                 self.mark[ids] = 0
         return ids, scores, int(visited), top, lse
+
+    def _query_dense(self, words, zrow, k, norm, visited):
+        """``query`` when most places are touched: score every place, then one fused pass for
+        top-k and the normaliser (same answers, no per-place bookkeeping)."""
+        n = self.n
+        scores = np.empty(n, dtype=np.float64)
+        _dense_scores_jit(words, zrow, self.kparent, self.start, self.count, self.pool,
+                          self.child_indptr, self.child_indices, self.d2, self.d3, self.d4,
+                          self.defaults, n, scores)
+        kk = 0 if k is None else min(int(k), n)
+        top_ids = np.empty(kk, dtype=np.int64)
+        top_scores = np.empty(kk, dtype=np.float64)
+        m, lse = _top_k_lse_jit(scores, n, kk, top_ids, top_scores)
+        top = (top_ids[:m], top_scores[:m]) if k is not None else None
+        return (np.arange(n, dtype=np.int64), scores, visited, top,
+                float(lse) if norm else None)
 
     def _top_k(self, ids, scores, k):
         k = min(k, self.n)

@@ -7,6 +7,8 @@ the caller resets afterwards (only the touched entries, so a query costs O(posti
 and not O(n_places)).
 """
 
+import math
+
 from . import jit
 
 
@@ -97,3 +99,75 @@ def _top_untouched(order, valid, mark, k, out):
 
 _accumulate_jit = jit(_accumulate)
 _top_untouched_jit = jit(_top_untouched)
+
+
+def _count_visits(words, z, start, count, child_indptr, child_indices):
+    """Postings a query would visit (what :func:`_accumulate` returns as ``visited``)."""
+    visited = 0
+    for t in range(words.size):
+        q = words[t]
+        visited += count[q]
+        for cc in range(child_indptr[q], child_indptr[q + 1]):
+            c = child_indices[cc]
+            if z[c] == 0:
+                visited += count[c]
+    return visited
+
+
+def _dense_scores(words, z, kparent, start, count, pool, child_indptr, child_indices,
+                  d2, d3, d4, defaults, n, out):
+    """Scores of all ``n`` places into ``out[:n]``: defaults plus the query's corrections.
+
+    The same sums as :func:`_accumulate`, without first-touch bookkeeping: the cheaper path
+    when a query touches most places (common words).
+    """
+    for i in range(n):
+        out[i] = defaults[i]
+    for t in range(words.size):
+        q = words[t]
+        w = d4[q] if z[kparent[q]] != 0 else d3[q]
+        for j in range(start[q], start[q] + count[q]):
+            out[pool[j]] += w
+        for cc in range(child_indptr[q], child_indptr[q + 1]):
+            c = child_indices[cc]
+            if z[c] != 0:
+                continue
+            w2 = d2[c]
+            for j in range(start[c], start[c] + count[c]):
+                out[pool[j]] += w2
+
+
+def _top_k_lse(scores, n, k, top_ids, top_scores):
+    """Top ``k`` of ``scores[:n]`` (best first, ties: lower index first) and their logsumexp.
+
+    Returns (number of top entries filled, logsumexp of scores[:n]).
+    """
+    m = 0
+    mx = -math.inf
+    for i in range(n):
+        s = scores[i]
+        if s > mx:
+            mx = s
+        if k > 0 and (m < k or s > top_scores[m - 1]):
+            # insert after every entry >= s (earlier indices win ties)
+            pos = m if m < k else k - 1
+            while pos > 0 and top_scores[pos - 1] < s:
+                if pos < k:
+                    top_scores[pos] = top_scores[pos - 1]
+                    top_ids[pos] = top_ids[pos - 1]
+                pos -= 1
+            top_scores[pos] = s
+            top_ids[pos] = i
+            if m < k:
+                m += 1
+    if n == 0 or not math.isfinite(mx):
+        return m, mx
+    acc = 0.0
+    for i in range(n):
+        acc += math.exp(scores[i] - mx)
+    return m, mx + math.log(acc)
+
+
+_count_visits_jit = jit(_count_visits)
+_dense_scores_jit = jit(_dense_scores)
+_top_k_lse_jit = jit(_top_k_lse)
