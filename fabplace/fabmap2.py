@@ -23,8 +23,8 @@ from sklearn.utils import check_random_state
 
 from ._kernels.inverted import (
     _accumulate_jit,
-    _count_visits_jit,
     _dense_scores_jit,
+    _query_terms_jit,
     _top_k_lse_jit,
     _top_untouched_jit,
 )
@@ -253,17 +253,18 @@ class _InvertedIndex:
         Returns (ids int64, scores, visited, top (ids, scores) or None, lse or None).
         """
         words = np.flatnonzero(zrow)
+        qs = np.empty(words.size + self.V, dtype=np.int64)
+        ws = np.empty(words.size + self.V, dtype=np.float64)
+        m = _query_terms_jit(words, zrow, self.kparent, self.child_indptr, self.child_indices,
+                             self.d2, self.d3, self.d4, qs, ws)
         if self.n >= _DENSE_MIN_PLACES:
-            est = _count_visits_jit(words, zrow, self.start, self.count, self.child_indptr,
-                                    self.child_indices)
-            if est >= self.n // 2:
+            visited = int(self.count[qs[:m]].sum())
+            if visited >= self.n // 2:
                 with self.lock:
-                    return self._query_dense(words, zrow, k, norm, int(est))
+                    return self._query_dense(qs, ws, m, k, norm, visited)
         with self.lock:
-            n_t, visited = _accumulate_jit(
-                words, zrow, self.kparent, self.start, self.count, self.pool,
-                self.child_indptr, self.child_indices, self.d2, self.d3, self.d4,
-                self.acc, self.mark, self.touched)
+            n_t, visited = _accumulate_jit(qs, ws, m, self.start, self.count, self.pool,
+                                           self.acc, self.mark, self.touched)
             ids = self.touched[:n_t].astype(np.int64)
             try:
                 scores = self.defaults[ids] + self.acc[ids]
@@ -273,19 +274,17 @@ class _InvertedIndex:
                 self.mark[ids] = 0
         return ids, scores, int(visited), top, lse
 
-    def _query_dense(self, words, zrow, k, norm, visited):
+    def _query_dense(self, qs, ws, m, k, norm, visited):
         """``query`` when most places are touched: score every place, then one fused pass for
         top-k and the normaliser (same answers, no per-place bookkeeping)."""
         n = self.n
         scores = np.empty(n, dtype=np.float64)
-        _dense_scores_jit(words, zrow, self.kparent, self.start, self.count, self.pool,
-                          self.child_indptr, self.child_indices, self.d2, self.d3, self.d4,
-                          self.defaults, n, scores)
+        _dense_scores_jit(qs, ws, m, self.start, self.count, self.pool, self.defaults, n, scores)
         kk = 0 if k is None else min(int(k), n)
         top_ids = np.empty(kk, dtype=np.int64)
         top_scores = np.empty(kk, dtype=np.float64)
-        m, lse = _top_k_lse_jit(scores, n, kk, top_ids, top_scores)
-        top = (top_ids[:m], top_scores[:m]) if k is not None else None
+        n_top, lse = _top_k_lse_jit(scores, n, kk, top_ids, top_scores)
+        top = (top_ids[:n_top], top_scores[:n_top]) if k is not None else None
         return (np.arange(n, dtype=np.int64), scores, visited, top,
                 float(lse) if norm else None)
 

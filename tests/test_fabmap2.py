@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 from scipy.special import logsumexp
 
-from fabplace._kernels.inverted import _accumulate, _accumulate_jit
+from fabplace._kernels.inverted import _accumulate, _accumulate_jit, _query_terms, _query_terms_jit
 from fabplace.chow_liu import ChowLiuTree
 from fabplace.exceptions import NotFittedError
 from fabplace.fabmap import FabMap
@@ -262,12 +262,13 @@ def test_numba_kernel_equals_python_and_numpy_reference(model):
     for z in random_obs(6, V, rng):
         words = np.flatnonzero(z)
         res = []
-        for fn in (_accumulate_jit, _accumulate):
+        for terms, fn in ((_query_terms_jit, _accumulate_jit), (_query_terms, _accumulate)):
             acc, mark = np.zeros(ix.n), np.zeros(ix.n, dtype=np.uint8)
             touched = np.zeros(ix.n, dtype=np.int32)
-            n_t, visited = fn(words, z, ix.kparent, ix.start, ix.count, ix.pool,
-                              ix.child_indptr, ix.child_indices, ix.d2, ix.d3, ix.d4,
-                              acc, mark, touched)
+            qs, ws = np.empty(words.size + V, np.int64), np.empty(words.size + V)
+            m = terms(words, z, ix.kparent, ix.child_indptr, ix.child_indices,
+                      ix.d2, ix.d3, ix.d4, qs, ws)
+            n_t, visited = fn(qs, ws, m, ix.start, ix.count, ix.pool, acc, mark, touched)
             ids = touched[:n_t]
             assert mark.sum() == n_t and np.array_equal(np.sort(ids), np.flatnonzero(mark))
             dense = ix.defaults[: ix.n].copy()

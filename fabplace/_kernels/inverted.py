@@ -12,9 +12,9 @@ import math
 from . import jit
 
 
-def _accumulate(words, z, kparent, start, count, pool, child_indptr, child_indices,
-                d2, d3, d4, acc, mark, touched):
-    """Corrections of every place touched by one query.
+def _query_terms(words, z, kparent, child_indptr, child_indices, d2, d3, d4, qs, ws):
+    """The (word, delta) pairs of one query: every place in word ``qs[t]``'s postings gains
+    ``ws[t]``.
 
     Parameters
     ----------
@@ -24,14 +24,44 @@ def _accumulate(words, z, kparent, start, count, pool, child_indptr, child_indic
         The query.
     kparent : ndarray of int64, shape (V,)
         Parent word, the word itself for a root (then d3 == d4, so the choice is moot).
-    start, count : ndarray of int64, shape (V,)
-        Posting segment of each word in ``pool``.
-    pool : ndarray of int32
-        Place ids.
     child_indptr : ndarray of int64, shape (V + 1,); child_indices : ndarray of int64
         Tree children of each word (CSR); empty under naive Bayes (d2 = 0 there).
     d2, d3, d4 : ndarray of float64, shape (V,)
         Per-word deltas.
+    qs : ndarray of int64, shape (>= n_obs + V,); ws : ndarray of float64, same shape
+        Output: the pairs (an observed word's d4 or d3, then d2 of each unobserved child).
+
+    Returns
+    -------
+    m : int
+        Number of pairs written.
+    """
+    m = 0
+    for t in range(words.size):
+        q = words[t]
+        qs[m] = q
+        ws[m] = d4[q] if z[kparent[q]] != 0 else d3[q]
+        m += 1
+        for cc in range(child_indptr[q], child_indptr[q + 1]):
+            c = child_indices[cc]
+            if z[c] == 0:
+                qs[m] = c
+                ws[m] = d2[c]
+                m += 1
+    return m
+
+
+def _accumulate(qs, ws, m, start, count, pool, acc, mark, touched):
+    """Corrections of every place touched by one query's (word, delta) pairs.
+
+    Parameters
+    ----------
+    qs, ws, m
+        The pairs from :func:`_query_terms`.
+    start, count : ndarray of int64, shape (V,)
+        Posting segment of each word in ``pool``.
+    pool : ndarray of int32
+        Place ids.
     acc : ndarray of float64, shape (>= n_places,)
         Scratch: on return acc[i] holds the correction of each touched place i.
     mark : ndarray of uint8, shape (>= n_places,)
@@ -47,13 +77,12 @@ def _accumulate(words, z, kparent, start, count, pool, child_indptr, child_indic
     """
     n_t = 0
     visited = 0
-    for t in range(words.size):
-        q = words[t]
-        w = d4[q] if z[kparent[q]] != 0 else d3[q]
+    for t in range(m):
+        q = qs[t]
+        w = ws[t]
         s = start[q]
-        m = count[q]
-        visited += m
-        for j in range(s, s + m):
+        visited += count[q]
+        for j in range(s, s + count[q]):
             i = pool[j]
             if mark[i] == 0:
                 mark[i] = 1
@@ -62,23 +91,6 @@ def _accumulate(words, z, kparent, start, count, pool, child_indptr, child_indic
                 acc[i] = w
             else:
                 acc[i] += w
-        for cc in range(child_indptr[q], child_indptr[q + 1]):
-            c = child_indices[cc]
-            if z[c] != 0:
-                continue
-            w2 = d2[c]
-            s = start[c]
-            m = count[c]
-            visited += m
-            for j in range(s, s + m):
-                i = pool[j]
-                if mark[i] == 0:
-                    mark[i] = 1
-                    touched[n_t] = i
-                    n_t += 1
-                    acc[i] = w2
-                else:
-                    acc[i] += w2
     return n_t, visited
 
 
@@ -97,44 +109,24 @@ def _top_untouched(order, valid, mark, k, out):
     return n
 
 
+_query_terms_jit = jit(_query_terms)
 _accumulate_jit = jit(_accumulate)
 _top_untouched_jit = jit(_top_untouched)
 
 
-def _count_visits(words, z, start, count, child_indptr, child_indices):
-    """Postings a query would visit (what :func:`_accumulate` returns as ``visited``)."""
-    visited = 0
-    for t in range(words.size):
-        q = words[t]
-        visited += count[q]
-        for cc in range(child_indptr[q], child_indptr[q + 1]):
-            c = child_indices[cc]
-            if z[c] == 0:
-                visited += count[c]
-    return visited
-
-
-def _dense_scores(words, z, kparent, start, count, pool, child_indptr, child_indices,
-                  d2, d3, d4, defaults, n, out):
+def _dense_scores(qs, ws, m, start, count, pool, defaults, n, out):
     """Scores of all ``n`` places into ``out[:n]``: defaults plus the query's corrections.
 
-    The same sums as :func:`_accumulate`, without first-touch bookkeeping: the cheaper path
-    when a query touches most places (common words).
+    The sums of :func:`_accumulate` without first-touch bookkeeping: the cheaper path when
+    a query touches most places (common words).
     """
     for i in range(n):
         out[i] = defaults[i]
-    for t in range(words.size):
-        q = words[t]
-        w = d4[q] if z[kparent[q]] != 0 else d3[q]
+    for t in range(m):
+        q = qs[t]
+        w = ws[t]
         for j in range(start[q], start[q] + count[q]):
             out[pool[j]] += w
-        for cc in range(child_indptr[q], child_indptr[q + 1]):
-            c = child_indices[cc]
-            if z[c] != 0:
-                continue
-            w2 = d2[c]
-            for j in range(start[c], start[c] + count[c]):
-                out[pool[j]] += w2
 
 
 def _top_k_lse(scores, n, k, top_ids, top_scores):
@@ -168,6 +160,5 @@ def _top_k_lse(scores, n, k, top_ids, top_scores):
     return m, mx + math.log(acc)
 
 
-_count_visits_jit = jit(_count_visits)
 _dense_scores_jit = jit(_dense_scores)
 _top_k_lse_jit = jit(_top_k_lse)
