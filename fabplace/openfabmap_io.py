@@ -356,6 +356,20 @@ def read_results(path: str | os.PathLike) -> np.ndarray:
     return mat
 
 
+def _posterior_matrix(posteriors) -> np.ndarray:
+    """Validated float64 (n, n + 1) posterior matrix (both results writers)."""
+    P = np.asarray(posteriors)
+    if P.dtype == object or P.dtype.kind not in "biuf":
+        raise TypeError(f"posteriors have dtype {P.dtype}; expected floats")
+    P = P.astype(np.float64, copy=False)
+    if P.ndim != 2 or P.shape[1] != P.shape[0] + 1:
+        raise ValueError(f"posteriors must have shape (n, n + 1) (column 0 = new place), "
+                         f"got {P.shape}")
+    if not np.isfinite(P).all():
+        raise ValueError("posteriors contain NaN or inf; write 0 for non-existent hypotheses")
+    return P
+
+
 def write_results(path: str | os.PathLike, posteriors) -> Path:
     """Write an (n, n + 1) posterior matrix as float64 node ``"Results"``.
 
@@ -374,16 +388,7 @@ def write_results(path: str | os.PathLike, posteriors) -> Path:
     -------
     Path
     """
-    P = np.asarray(posteriors)
-    if P.dtype == object or P.dtype.kind not in "biuf":
-        raise TypeError(f"posteriors have dtype {P.dtype}; expected floats")
-    P = P.astype(np.float64, copy=False)
-    if P.ndim != 2 or P.shape[1] != P.shape[0] + 1:
-        raise ValueError(f"posteriors must have shape (n, n + 1) (column 0 = new place), "
-                         f"got {P.shape}")
-    if not np.isfinite(P).all():
-        raise ValueError("posteriors contain NaN or inf; write 0 for non-existent hypotheses")
-    return _write_matrix(path, RESULTS_NODE, P)
+    return _write_matrix(path, RESULTS_NODE, _posterior_matrix(posteriors))
 
 
 # ------------------------------------------------------------------ plain-text results
@@ -469,14 +474,7 @@ def write_text_results(path: str | os.PathLike, posteriors) -> Path:
     """
     from .io import atomic_write
 
-    P = np.asarray(posteriors)
-    if P.dtype == object or P.dtype.kind not in "biuf":
-        raise TypeError(f"posteriors have dtype {P.dtype}; expected floats")
-    P = P.astype(np.float64, copy=False)
-    if P.ndim != 2 or P.shape[1] != P.shape[0] + 1:
-        raise ValueError(f"posteriors must have shape (n, n + 1) (column 0 = new place), got {P.shape}")
-    if not np.isfinite(P).all():
-        raise ValueError("posteriors contain NaN or inf")
+    P = _posterior_matrix(posteriors)
     n = P.shape[0]
     places = P[:, 1:]
     if np.triu(places).any():
