@@ -233,7 +233,7 @@ def _cmd_run_matrices(args, cfg) -> int:
     """``fabplace run --observations TEST.npy ...``: openFABMAP-style batch comparison."""
     from .batch import compare_sequence, compare_to_map, load_observation_matrix
     from .evaluation.protocol import build_fabmap
-    from .evaluation.report import write_csv
+    from .evaluation.report import write_csv, write_json
     from .io import atomic_write
     from .openfabmap_io import write_text_results
 
@@ -290,8 +290,7 @@ def _cmd_run_matrices(args, cfg) -> int:
         "total_seconds": float(result.compare_seconds.sum() + result.add_seconds.sum()),
         "n_best_new_place": int(np.sum(best == 0)),
     }
-    with atomic_write(out / "summary.json", "w") as fh:
-        json.dump(summary, fh, indent=2)
+    write_json(out / "summary.json", summary)
     print(f"{Z.shape[0]} queries x {tree.n_words_} words, variant {summary['variant']}: median "
           f"{summary['median_compare_ms'] or 0:.3f} ms per query; best hypothesis is the new place for "
           f"{summary['n_best_new_place']}")
@@ -398,9 +397,9 @@ def _n_clusters(args, n_map: int) -> int:
 
 
 def cmd_compact(args) -> int:
-    from .evaluation.compact_eval import cluster_summary, compute_descriptors, plot_clusters, write_json
     from .compact import build_compact_map
-    from .evaluation.report import write_csv
+    from .evaluation.compact_eval import cluster_summary, compute_descriptors, plot_clusters
+    from .evaluation.report import write_csv, write_json
 
     split = _compact_inputs(args)
     images = split.map_images if split is not None else _list_images([args.dataset])
@@ -431,8 +430,9 @@ def cmd_compact(args) -> int:
 
 
 def _cmd_evaluate_hierarchical(args) -> int:
-    from .evaluation.compact_eval import compute_descriptors, evaluate_compact, plot_clusters, write_json
-    from .evaluation.report import write_csv
+    from .evaluation.compact_eval import compute_descriptors, evaluate_compact, plot_clusters
+    from .evaluation.report import markdown_table, write_csv, write_json
+    from .io import atomic_write
 
     split = _compact_inputs(args)
     if split is None:
@@ -450,21 +450,17 @@ def _cmd_evaluate_hierarchical(args) -> int:
     keys = ["accuracy", "accuracy_strict", "cluster_hit_rate", "distance_evaluations_per_query", "ms_per_query"]
     rows = [{"localisation": "hierarchical", **{k: m[k] for k in keys}},
             {"localisation": "flat", "accuracy": m["flat_accuracy"], "accuracy_strict": m["flat_accuracy_strict"],
-             "cluster_hit_rate": "", "distance_evaluations_per_query": m["flat_distance_evaluations_per_query"],
+             "cluster_hit_rate": None, "distance_evaluations_per_query": m["flat_distance_evaluations_per_query"],
              "ms_per_query": m["flat_ms_per_query"]}]
     write_csv(out / "metrics.csv", rows)
-    fmt = lambda v: f"{v:.3f}" if isinstance(v, float) else str(v)  # noqa: E731
-    md = [f"# Hierarchical localisation: {args.descriptor}, {args.method}, {cm.n_clusters} clusters, "
-          f"{args.metric}, top {args.top_k_clusters}", "", m["protocol"] + f"; tolerance ±{m['tolerance']} frames. "
-          "No metric positions: accuracy is place-match accuracy under the dataset's ground truth.", "",
-          "| localisation | " + " | ".join(keys) + " |", "|---" * (len(keys) + 1) + "|"]
-    md += ["| " + " | ".join(fmt(r[k]) if k in r else "" for k in ["localisation", *keys]) + " |" for r in rows]
-    from .io import atomic_write
-
+    md = (f"# Hierarchical localisation: {args.descriptor}, {args.method}, {cm.n_clusters} clusters, "
+          f"{args.metric}, top {args.top_k_clusters}\n\n{m['protocol']}; tolerance ±{m['tolerance']} frames. "
+          "No metric positions: accuracy is place-match accuracy under the dataset's ground truth.\n\n"
+          + markdown_table(rows))
     with atomic_write(out / "metrics.md", "w") as fh:
-        fh.write("\n".join(md) + "\n")
+        fh.write(md)
     plot_clusters(cm, out / "clusters.png")
-    print("\n".join(md))
+    print(md, end="")
     print(f"outputs in {out}: metrics.json, metrics.md, metrics.csv, compact_map.npz, clusters.png")
     return 0
 

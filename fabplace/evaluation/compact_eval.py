@@ -13,7 +13,6 @@ strip). Both are stated in the outputs.
 """
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -269,24 +268,3 @@ def evaluate_compact(split: LocalizationSplit, map_descriptors, query_descriptor
         **{f"map_{k}": v for k, v in cluster_summary(cm).items()},
     }
     return cm, m
-
-
-def write_json(path, obj) -> Path:
-    """Write ``obj`` as indented JSON, atomically (NaN written as null)."""
-    from ..io import atomic_write
-
-    def clean(v):
-        if isinstance(v, float) and not np.isfinite(v):
-            return None
-        if isinstance(v, dict):
-            return {k: clean(x) for k, x in v.items()}
-        if isinstance(v, (list, tuple)):
-            return [clean(x) for x in v]
-        if isinstance(v, np.generic):
-            return clean(v.item())
-        return v
-
-    path = Path(path)
-    with atomic_write(path, "w") as fh:
-        json.dump(clean(obj), fh, indent=2)
-    return path
