@@ -22,6 +22,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
+from .clustering import SelfOrganizingMap, SpectralClustering, check_n_clusters
 from .descriptors.distances import METRICS
 from .exceptions import FormatError
 from .io import load_npz, save_npz
@@ -115,16 +116,6 @@ def _relabel(labels, n):
     new = np.full(n, EXCLUDED, dtype=np.int64)
     new[keep] = inverse
     return new, values.astype(np.int64)
-
-
-def _check_n_clusters(n_clusters, n_samples) -> int:
-    """1 <= n_clusters <= n_samples, an integer (mirrors clustering.quality.check_n_clusters)."""
-    if isinstance(n_clusters, (bool, np.bool_)) or not isinstance(n_clusters, numbers.Integral):
-        raise TypeError(f"n_clusters must be an integer; got {n_clusters!r}")
-    if not 1 <= int(n_clusters) <= n_samples:
-        raise ValueError(f"n_clusters must be in [1, {n_samples}] (the number of map images); "
-                         f"got {n_clusters}")
-    return int(n_clusters)
 
 
 def _jsonable(params: Mapping[str, Any]) -> dict:
@@ -498,7 +489,7 @@ def build_compact_map(descriptors, n_clusters, *, method="spectral", metric="euc
     X = _as_descriptors(descriptors)
     metric = _check_metric(metric)
     n = X.shape[0]
-    n_c = _check_n_clusters(n_clusters, n)
+    n_c = check_n_clusters(n_clusters, n)
     pos = _check_positions(positions, n)
     rs = random_state if isinstance(random_state, numbers.Integral) else None
     params: dict[str, Any] = {"n_clusters": n_c, "random_state": rs, **method_params}
@@ -510,14 +501,10 @@ def build_compact_map(descriptors, n_clusters, *, method="spectral", metric="euc
         params["step"] = n // n_c
         logger.debug("downsample: kept %d of %d images (step %d)", n_c, n, n // n_c)
     elif method == "spectral":
-        from .clustering import SpectralClustering  # lazy: optional, heavier dependency
-
         est = SpectralClustering(n_clusters=n_c, metric=metric, random_state=random_state,
                                  **method_params)
         labels = est.fit(X).labels_
     else:
-        from .clustering import SelfOrganizingMap
-
         grid = method_params.pop("grid", (1, n_c))
         grid_t = tuple(int(g) for g in np.atleast_1d(grid))
         if int(np.prod(grid_t)) != n_c:

@@ -163,4 +163,4 @@ def test_bad_parameters_are_one_line_errors(tmp_path, capsys):
     assert main(["compact", str(DEMO), "--n-clusters", "500", "--descriptor", "hog",
                  "--out", str(tmp_path / "x"), "-q"]) == 2
     err = capsys.readouterr().err
-    assert "n_clusters must be in [1, 24]" in err and "Traceback" not in err
+    assert "n_clusters=500 is larger than the number of samples N=24" in err and "Traceback" not in err

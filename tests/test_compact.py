@@ -143,7 +143,6 @@ def test_build_rejects_bad_options():
 
 @pytest.mark.parametrize("method", ["spectral", "som"])
 def test_build_with_clustering(method):
-    pytest.importorskip("fabplace.clustering")
     rng = np.random.default_rng(0)
     X = np.vstack([rng.normal(0.0, 0.1, (15, 3)), rng.normal(5.0, 0.1, (15, 3))])
     kw = {"n_neighbors": 5} if method == "spectral" else {"n_epochs": 20}

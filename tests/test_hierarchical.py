@@ -358,7 +358,7 @@ def test_hierarchical_fabmap_fine_step_is_exact_on_members(tree, top_k):
 
 
 def test_score_matrix_feeds_traverse_metrics(tree):
-    protocol = pytest.importorskip("fabplace.evaluation.protocol")
+    from fabplace.evaluation import protocol
     Z = binary(12, 8)
     labels = np.arange(12) // 3
     h = HierarchicalFabMap(build_cluster_fabmap(tree, Z, labels), Z, labels, top_k=2)
