@@ -21,25 +21,33 @@ import numpy as np
 from . import jit
 
 
+def _nearest_unit(X, i, W):
+    """(index, squared Euclidean distance) of the unit of ``W`` nearest to ``X[i]``; ties go
+    to the lowest index."""
+    best = -1
+    best_d = np.inf
+    for j in range(W.shape[0]):
+        s = 0.0
+        for a in range(X.shape[1]):
+            diff = X[i, a] - W[j, a]
+            s += diff * diff
+        if s < best_d:
+            best_d = s
+            best = j
+    return best, best_d
+
+
+_nearest_unit = jit(_nearest_unit)
+
+
 def _bmu(X, W, idx, dist):
     """Best-matching unit of every row of ``X``.
 
     X : (N, D) float64, W : (M, D) float64, idx : (N,) int64 out (ties -> lowest index),
     dist : (N,) float64 out, the Euclidean distance to that unit.
     """
-    n, d = X.shape
-    m = W.shape[0]
-    for i in range(n):
-        best = -1
-        best_d = np.inf
-        for j in range(m):
-            s = 0.0
-            for a in range(d):
-                diff = X[i, a] - W[j, a]
-                s += diff * diff
-            if s < best_d:
-                best_d = s
-                best = j
+    for i in range(X.shape[0]):
+        best, best_d = _nearest_unit(X, i, W)
         idx[i] = best
         dist[i] = math.sqrt(best_d)
 
@@ -62,16 +70,7 @@ def _train_epoch(X, W, grid_d2, order, t0, n_total, lr0, lr_end, sig0, sig_end):
         f = (t0 + step) / denom
         lr = lr0 * (lr_end / lr0) ** f
         sig = sig0 * (sig_end / sig0) ** f
-        best = -1
-        best_d = np.inf
-        for j in range(m):
-            s = 0.0
-            for a in range(d):
-                diff = X[i, a] - W[j, a]
-                s += diff * diff
-            if s < best_d:
-                best_d = s
-                best = j
+        best, _ = _nearest_unit(X, i, W)
         inv = 1.0 / (2.0 * sig * sig)
         for j in range(m):
             g = lr * math.exp(-grid_d2[best, j] * inv)
