@@ -23,7 +23,7 @@ from typing import Any, Mapping
 import numpy as np
 
 from .clustering import SelfOrganizingMap, SpectralClustering, check_n_clusters
-from .descriptors.distances import METRICS
+from .descriptors.distances import METRICS, _as_matrix
 from .exceptions import FormatError
 from .io import load_npz, save_npz
 
@@ -42,13 +42,8 @@ EXCLUDED = -1
 # --------------------------------------------------------------------------------------
 # validation helpers (shared with fabplace.hierarchical)
 def _as_descriptors(X, name="descriptors", *, n_features=None, allow_empty=False) -> np.ndarray:
-    """Validate a (n, D) real matrix: finite, C-contiguous float64."""
-    arr = np.asarray(X)
-    if arr.dtype == object or arr.dtype.kind not in "iuf":
-        raise TypeError(f"{name} must be a real numeric array; got dtype {arr.dtype}")
-    if arr.ndim != 2:
-        hint = f" (use {name}[None, :] for a single descriptor)" if arr.ndim == 1 else ""
-        raise ValueError(f"{name} must be 2-D (n, D); got shape {arr.shape}{hint}")
+    """Validate a (n, D) real matrix: finite, C-contiguous float64, D >= 1 (and = n_features)."""
+    arr = _as_matrix(X, name)  # dtype, 2-D, finite (the distances' own checks)
     if n_features is not None and arr.shape[1] != n_features:
         raise ValueError(f"{name} must have D = {n_features} columns (as the map); "
                          f"got shape {arr.shape}")
@@ -56,11 +51,6 @@ def _as_descriptors(X, name="descriptors", *, n_features=None, allow_empty=False
         raise ValueError(f"{name} has no columns (shape {arr.shape}); descriptors need D >= 1")
     if arr.shape[0] == 0 and not allow_empty:
         raise ValueError(f"{name} is empty (shape {arr.shape}); a map needs at least one image")
-    arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
-        bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=1)))
-        raise ValueError(f"{name} contains NaN or infinite values ({bad} row(s)); clean or "
-                         "drop those images first")
     return arr
 
 
