@@ -69,6 +69,10 @@ def _config(args) -> dict:
         cfg["fabmap"]["new_place"] = args.new_place
     if getattr(args, "variant", None):
         cfg["fabmap"]["variant"] = args.variant
+    if getattr(args, "sequence", None) is not None:
+        if args.sequence < 0:
+            raise SystemExit(f"fabplace: --sequence must be >= 0 frames (0 = single images), got {args.sequence}")
+        cfg["sequence"]["length"] = args.sequence
     return cfg
 
 
@@ -260,6 +264,11 @@ def _cmd_run_matrices(args, cfg) -> int:
         raise SystemExit("fabplace run: --new-place sampled needs --train-observations")
     fabmap = build_fabmap(tree, cfg, train)
     window = 0 if args.window is None else args.window
+    seq_len = int(cfg["sequence"]["length"])
+    if seq_len and not args.map_observations and window < seq_len:
+        logger.warning("--sequence %d: the %d most recent rows are kept out of the map so that a "
+                       "sequence never matches itself (--window %d)", seq_len, seq_len, window)
+        window = seq_len
     if args.map_observations:
         M = load_observation_matrix(args.map_observations)
         if M.shape[1] != tree.n_words_:
@@ -268,6 +277,15 @@ def _cmd_run_matrices(args, cfg) -> int:
         result = compare_to_map(fabmap, Z, progress=not args.quiet)
     else:
         result = compare_sequence(fabmap, Z, window=window, progress=not args.quiet)
+    if seq_len:
+        from .evaluation.protocol import rescore_traverse
+        from .posterior import posterior as _posterior
+
+        ll = np.where(np.isnan(result.log_likelihood), -np.inf, result.log_likelihood)
+        seq_ll = rescore_traverse(ll, {**cfg, "descriptor": {**cfg["descriptor"], "name": "none"}})
+        with np.errstate(invalid="ignore"):
+            post = _posterior(seq_ll, smoothing=cfg["fabmap"]["smoothing"])
+        result.posterior[:] = np.where(np.isfinite(ll), post, result.posterior)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     for name, arr in (("posteriors.npy", result.posterior), ("log_likelihoods.npy", result.log_likelihood)):
@@ -286,6 +304,7 @@ def _cmd_run_matrices(args, cfg) -> int:
         "variant": cfg["fabmap"]["variant"], "model": cfg["fabmap"]["model"],
         "new_place": cfg["fabmap"]["new_place"], "n_queries": int(Z.shape[0]), "n_words": int(tree.n_words_),
         "mode": "map" if args.map_observations else "sequence", "window": window,
+        "sequence_length": seq_len,
         "median_compare_ms": float(np.median(cmp_ms)) if cmp_ms.size else None,
         "total_seconds": float(result.compare_seconds.sum() + result.add_seconds.sum()),
         "n_best_new_place": int(np.sum(best == 0)),
@@ -299,7 +318,8 @@ def _cmd_run_matrices(args, cfg) -> int:
 
 
 def cmd_run(args) -> int:
-    from .evaluation.protocol import build_detector, build_fabmap, run_sequence
+    from .evaluation.protocol import build_descriptor, build_detector, build_fabmap, run_sequence
+    from .evaluation.run import compute_descriptors
     from .evaluation.report import write_csv
 
     cfg = _config(args)
@@ -316,10 +336,12 @@ def cmd_run(args) -> int:
     if not models.encoder.uses_words:
         cfg["loop_closure"]["geometric_verification"] = False
     obs, feats = models.encoder.encode_many(images, progress=not args.quiet, desc="encoding")
+    descriptor = build_descriptor(cfg, "sequence")
+    descs = None if descriptor is None else compute_descriptors(descriptor, images, progress=not args.quiet)
     fabmap = build_fabmap(models.tree, cfg, models.training_observations)
     detector = build_detector(fabmap, cfg)
     results = run_sequence(detector, obs, feats if cfg["loop_closure"]["geometric_verification"] else None,
-                           progress=not args.quiet)
+                           descriptors=descs, progress=not args.quiet)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     write_csv(out / "detections.csv", [
@@ -328,8 +350,7 @@ def cmd_run(args) -> int:
          "probability": r.probability, "new_place_probability": r.new_place_probability,
          "log_odds": r.log_odds, "accepted": r.accepted} for r in results])
     # frames still inside the window join the map before it is saved
-    detector.window = 0
-    detector._flush_window()
+    detector.flush(keep=0)
     fabmap.save(out / "map.npz")
     # the encoder and tree beside the map: `fabplace query` encodes new images the same way
     from .training import save_models
@@ -371,7 +392,8 @@ def cmd_evaluate(args) -> int:
     cfg = _config(args)
     dataset = load_dataset(args.dataset)
     models = _models(args)
-    evaluate_dataset(dataset, models, cfg, args.out, progress=not args.quiet, plots=not args.no_plots)
+    evaluate_dataset(dataset, models, cfg, args.out, progress=not args.quiet, plots=not args.no_plots,
+                     baseline=args.baseline)
     print((Path(args.out) / "metrics.md").read_text())
     print(f"outputs in {args.out}: metrics.json, metrics.md, metrics.csv, detections.csv"
           + ("" if args.no_plots else ", pr_curve.png, posterior_matrix.png"))
@@ -523,6 +545,9 @@ def _add_config(p):
     p.add_argument("--window", type=int, help="frames excluded from the hypotheses (default 40)")
     p.add_argument("--new-place", choices=["mean_field", "sampled"], help="new-place model")
     p.add_argument("--no-geometric", action="store_true", help="turn off geometric verification")
+    p.add_argument("--sequence", type=int, metavar="L",
+                   help="sequence matching: score each frame by the best-aligned run of its last L "
+                        "frames (causal, SeqSLAM-style; route data only). 0 = single images (default)")
     p.add_argument("--variant", choices=VARIANTS,
                    help="FAB-MAP inference: fabmap1 (exact, default), fabmap2 (inverted index, same "
                         "posteriors for one-image places), lut (openFABMAP's integer look-up table, "
@@ -569,6 +594,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--tolerance", type=int, help="match tolerance in frames (default: the dataset's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--baseline", choices=["thumbnail"],
+                   help="also run a baseline in the same run and show it beside the method: "
+                        "thumbnail = 16x12 grey thumbnail, nearest reference by correlation")
     p.add_argument("--hierarchical", action="store_true",
                    help="localise the queries in a compact map of global descriptors (coarse: nearest "
                         "cluster representative, fine: nearest image inside) against flat nearest neighbour; "

@@ -35,9 +35,32 @@ DEFAULT_CONFIG: dict[str, Any] = {
         "p_new_place": 0.9,
         "motion_bias": 0.5,
     },
+    "descriptor": {
+        # whole-image descriptor fused with FAB-MAP's log-likelihoods (fabplace.fusion):
+        # "thumbnail" (SeqSLAM's patch-normalised 64x32 thumbnail) or "none"
+        "name": "thumbnail",
+        # w: a place moves by w x FAB-MAP's spread over places per standard deviation of
+        # descriptor similarity (0 = FAB-MAP alone). None = by protocol: 1 when localising
+        # against a reference map (traverses), 0 for loop closure within one run (README:
+        # measured on every shared dataset)
+        "weight": None,
+        # "sad" (SeqSLAM's sum of absolute differences, normalised) or "correlation"
+        "similarity": "sad",
+    },
+    "sequence": {
+        # L, frames per sequence (0 = single-image matching); route data only
+        "length": 0,
+        # also follow the map backwards (reversed traverses)
+        "reverse": False,
+        # the K summed frames are not independent: their log-likelihood is divided by this
+        "temperature": 1.0,
+        # local contrast normalisation over +-R places (None = the whole row)
+        "contrast_window": None,
+    },
     "evaluation": {
-        # None: use the dataset's match_tolerance_frames
+        # None: use the dataset's match_tolerance_frames (traverses: 0, matches.csv is final)
         "match_tolerance_frames": None,
+        "recall_at": [1, 5, 10],
     },
     "random_state": 0,
 }

@@ -15,6 +15,16 @@ Optional gates on the best candidate:
 
 A simple motion prior (openFABMAP's "motion model") is available: the previous posterior
 flows to the neighbouring places, the new place keeps prior ``p_new_place``.
+
+Two further sources of evidence can be added to FAB-MAP's likelihoods before the posterior:
+
+* a whole-image descriptor per frame (``descriptor_weight > 0``; :mod:`fabplace.fusion`),
+  compared with the places' descriptors and fused into the log-likelihoods;
+* sequence matching (``sequence_length = L > 0``; :mod:`fabplace.sequence`): the frame is
+  scored by the best-aligned run of its last L frames against the places, causally (only
+  frames already seen), as a log-likelihood against a new place built the same way. The
+  most recent ``max(window, L)`` frames are then kept out of the map, so that a sequence
+  never matches itself.
 """
 from __future__ import annotations
 
@@ -120,6 +130,20 @@ class LoopClosureDetector:
         Share of the moved mass that goes forward (place k -> k+1) vs backward.
     random_state : int, default 0
         Seed of RANSAC.
+    descriptor_weight : float, default 0.0
+        Weight of the whole-image descriptor in the fused log-likelihood (0 = FAB-MAP
+        alone; then no descriptor is needed).
+    similarity : {"sad", "correlation"}, default "sad"
+        Descriptor similarity (:func:`fabplace.fusion.similarity_matrix`).
+    sequence_length : int, default 0
+        L > 0 turns on sequence matching over the last L frames.
+    sequence_velocities : array-like of float, optional
+        Map frames per query frame tried by the alignment (default
+        :data:`fabplace.sequence.DEFAULT_VELOCITIES`).
+    sequence_temperature : float, default 1.0
+        Divides the sequence log-likelihood (:class:`fabplace.sequence.SequenceMatcher`).
+    sequence_contrast_window : int, optional
+        Local contrast normalisation window (None = over all places).
     """
 
     def __init__(
@@ -139,7 +163,16 @@ class LoopClosureDetector:
         p_new_place: float = 0.9,
         motion_bias: float = 0.5,
         random_state: int = 0,
+        descriptor_weight: float = 0.0,
+        similarity: str = "sad",
+        sequence_length: int = 0,
+        sequence_velocities=None,
+        sequence_temperature: float = 1.0,
+        sequence_contrast_window: int | None = None,
     ):
+        from .fusion import DescriptorMap
+        from .sequence import SequenceMatcher
+
         if int(window) < 0:
             raise ValueError(f"window must be >= 0, got {window}")
         if not 0.0 < float(threshold) <= 1.0:
@@ -166,7 +199,20 @@ class LoopClosureDetector:
         self.p_new_place = float(p_new_place)
         self.motion_bias = float(motion_bias)
         self.random_state = random_state
-        self._pending: deque = deque()  # (frame_id, observation, features) not yet in the map
+        if not (np.isfinite(float(descriptor_weight)) and float(descriptor_weight) >= 0):
+            raise ValueError(f"descriptor_weight must be >= 0, got {descriptor_weight}")
+        self.descriptor_weight = float(descriptor_weight)
+        self._descriptors = DescriptorMap(similarity=similarity) if self.descriptor_weight > 0 else None
+        if isinstance(sequence_length, bool) or int(sequence_length) != sequence_length or sequence_length < 0:
+            raise ValueError(f"sequence_length must be an integer >= 0, got {sequence_length!r}")
+        self.sequence_length = int(sequence_length)
+        self._sequence = (
+            SequenceMatcher(self.sequence_length, velocities=sequence_velocities,
+                            temperature=sequence_temperature, contrast_window=sequence_contrast_window)
+            if self.sequence_length > 0 else None
+        )
+        # (frame_id, observation, features, descriptor) not yet in the map
+        self._pending: deque = deque()
         self._place_features: list = []  # features of each place's first frame (GV)
         self._place_first_frame: list[int] = []
         self._recent: deque = deque(maxlen=max(self.consistency - 1, 1))
@@ -179,11 +225,26 @@ class LoopClosureDetector:
         """Frames processed so far."""
         return self._n_frames
 
-    def _flush_window(self) -> None:
-        # Frames older than the window become places.
-        while len(self._pending) > self.window:
-            frame_id, obs, feats = self._pending.popleft()
+    @property
+    def excluded_frames(self) -> int:
+        """Most recent frames kept out of the hypotheses: ``max(window, sequence_length)``."""
+        return max(self.window, self.sequence_length)
+
+    def flush(self, keep: int | None = None) -> None:
+        """Move pending frames into the map, keeping the ``keep`` most recent out.
+
+        Parameters
+        ----------
+        keep : int, optional
+            Defaults to :attr:`excluded_frames` (what :meth:`process` does); 0 puts every
+            frame seen into the map (e.g. before saving it).
+        """
+        keep = self.excluded_frames if keep is None else int(keep)
+        while len(self._pending) > keep:
+            frame_id, obs, feats, desc = self._pending.popleft()
             self.fabmap.add(obs[None, :], frame_ids=[frame_id])
+            if self._descriptors is not None:
+                self._descriptors.add(desc)
             self._place_features.append(feats)
             self._place_first_frame.append(frame_id)
 
@@ -219,7 +280,8 @@ class LoopClosureDetector:
         with np.errstate(divide="ignore"):
             return np.log(prior)
 
-    def process(self, observation, *, features=None, frame_id: int | None = None) -> LoopClosureResult:
+    def process(self, observation, *, features=None, descriptor=None,
+                frame_id: int | None = None) -> LoopClosureResult:
         """Process the next frame.
 
         Parameters
@@ -228,6 +290,8 @@ class LoopClosureDetector:
             Binary observation of the frame.
         features : Features, optional
             Its local features; required when ``geometric_verification`` is on.
+        descriptor : ndarray of float, shape (D,), optional
+            Its whole-image descriptor; required when ``descriptor_weight > 0``.
         frame_id : int, optional
             Defaults to the running frame counter.
 
@@ -242,10 +306,26 @@ class LoopClosureDetector:
         obs = np.asarray(observation)
         if obs.ndim != 1:
             raise ValueError(f"observation must be one vector of shape (n_bits,), got {obs.shape}")
-        self._flush_window()
+        desc = None
+        if self._descriptors is not None:
+            if descriptor is None:
+                raise ValueError("descriptor_weight > 0 needs the frame's descriptor")
+            desc = np.asarray(descriptor, dtype=np.float64)
+            if desc.ndim != 1 or not np.all(np.isfinite(desc)):
+                raise ValueError(f"descriptor must be one finite vector (D,), got shape {desc.shape}")
+            if self._descriptors.n_dims is not None and desc.size != self._descriptors.n_dims:
+                raise ValueError(f"descriptor has length {desc.size}, the map holds length "
+                                 f"{self._descriptors.n_dims}")
+        self.flush()
         n_places = self.fabmap.n_places
         t0 = time.perf_counter()
         loglik = self.fabmap.compare(obs[None, :])[0]
+        if self._descriptors is not None and n_places > 0:
+            from .fusion import fuse_descriptor_similarity
+
+            loglik = fuse_descriptor_similarity(loglik, self._descriptors.similarity(desc), self.descriptor_weight)
+        if self._sequence is not None:
+            loglik = self._sequence.push(loglik)
         if self.motion_model and n_places > 0:
             log_prior = self._motion_log_prior(n_places)
         else:
@@ -302,7 +382,7 @@ class LoopClosureDetector:
             # ranking score: the weakest link of the run, so "score >= t" means all k frames pass
             score = min(s for _, s, _ in run) if consistent else -np.inf
             accepted = consistent and all(d for _, _, d in run)
-        self._pending.append((frame_id, obs.astype(np.uint8, copy=True), features))
+        self._pending.append((frame_id, obs.astype(np.uint8, copy=True), features, desc))
         self._n_frames += 1
         return LoopClosureResult(
             frame=int(frame_id), best_place=best, best_frame=int(best_frame), probability=prob,

@@ -5,7 +5,8 @@ Every descriptor is a small class with ``name``, ``compute(image) -> (D,) float6
 its class and :func:`make_descriptor` builds one by name. Modules: ``homomorphic`` (the
 pre-treatment filter), ``fourier`` (Fourier signature), ``hog`` (panoramic and perspective
 HOG), ``gist`` (LMgist, panoramic bands, Payá-style), ``colour`` (RGB+HSL histogram),
-``edge_histogram`` (MPEG-7 EHD, local and slices), ``distances`` (euclidean, cosine,
+``edge_histogram`` (MPEG-7 EHD, local and slices), ``thumbnail`` (SeqSLAM's
+patch-normalised thumbnail and the plain thumbnail baseline), ``distances`` (euclidean, cosine,
 correlation).
 
 Panoramic variants (``fs``, ``hog``, ``gist_panoramic``, ``gist_paya``, ``colour``,
@@ -20,6 +21,7 @@ from .fourier import FourierSignature
 from .gist import Gist, PanoramicGist, PayaGist
 from .hog import PanoramicHOG, PerspectiveHOG
 from .homomorphic import homomorphic_filter
+from .thumbnail import Thumbnail
 
 #: name -> descriptor class (``cls.name == name``; ``cls(**obj.get_params())`` rebuilds obj)
 DESCRIPTORS = {
@@ -32,6 +34,7 @@ DESCRIPTORS = {
     "hog": PanoramicHOG,              # 8 bands x 8 bins (64), wrap-around gradients
     "hog_perspective": PerspectiveHOG,  # cv2.HOGDescriptor on a 64x64 resize (1764)
     "fs": FourierSignature,           # |row DFT|, first 16 coefficients (rows x 16)
+    "thumbnail": Thumbnail,           # SeqSLAM patch-normalised 64x32 grey thumbnail (2048)
 }
 
 
@@ -60,5 +63,5 @@ def make_descriptor(name: str, **params):
 __all__ = [
     "DESCRIPTORS", "make_descriptor", "ColourHistogram", "EdgeHistogram", "EdgeSliceHistogram",
     "FourierSignature", "Gist", "PanoramicGist", "PayaGist", "PanoramicHOG", "PerspectiveHOG",
-    "homomorphic_filter", "pairwise_distances", "nearest",
+    "homomorphic_filter", "Thumbnail", "pairwise_distances", "nearest",
 ]

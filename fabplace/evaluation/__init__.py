@@ -11,6 +11,7 @@ from .metrics import (
     n_with_match,
     pr_summary,
     precision_recall,
+    recall_at_k,
     top1_accuracy,
 )
 from .plots import (
@@ -30,6 +31,7 @@ __all__ = [
     "n_with_match",
     "pr_summary",
     "precision_recall",
+    "recall_at_k",
     "top1_accuracy",
     "plot_posterior_matrix",
     "plot_pr_curves",

@@ -20,6 +20,7 @@ __all__ = [
     "PRCurve",
     "dilate_ground_truth",
     "precision_recall",
+    "recall_at_k",
     "detection_correct",
     "n_with_match",
     "top1_accuracy",
@@ -300,6 +301,44 @@ def top1_accuracy(best_match, gt) -> float:
     if n == 0:
         return float("nan")
     return float(np.count_nonzero(ok & rows)) / n
+
+
+def recall_at_k(scores, gt, ks=(1, 5, 10)) -> dict[int, float]:
+    """Recall@K of a ranking: is a true match among the K highest-scored places?
+
+    Parameters
+    ----------
+    scores : array_like of float, shape (n_query, n_map)
+        Higher = better; ``-inf`` marks a place not ranked. NaN is refused.
+    gt : array_like of bool, shape (n_query, n_map)
+        Ground truth (dilate it first to apply a frame tolerance).
+    ks : iterable of int
+        Each K >= 1 (a K above ``n_map`` counts every place).
+
+    Returns
+    -------
+    dict
+        ``{K: fraction of the queries that have a true match with one in their top K}``;
+        NaN when no query has a match. Ties are broken by the lower place index, so the
+        figure never depends on luck.
+    """
+    gt = _as_gt(gt)
+    S = np.asarray(scores, dtype=np.float64)
+    if S.shape != gt.shape:
+        raise ValueError(f"scores of shape {S.shape} do not match gt of shape {gt.shape}")
+    if np.isnan(S).any():
+        raise ValueError("scores contain NaN")
+    ks = [int(k) for k in ks]
+    if any(k < 1 for k in ks):
+        raise ValueError(f"every K must be >= 1, got {ks}")
+    rows = np.flatnonzero(gt.any(axis=1))
+    if rows.size == 0:
+        return {k: float("nan") for k in ks}
+    # rank of the best true match = number of places scored above it (stable: lower index first)
+    order = np.argsort(-S[rows], axis=1, kind="stable")
+    hit_rank = np.argmax(gt[rows[:, None], order], axis=1)
+    ranked = S[rows, order[np.arange(rows.size), hit_rank]] > -np.inf  # an unranked match is no hit
+    return {k: float(np.count_nonzero((hit_rank < k) & ranked)) / rows.size for k in ks}
 
 
 def confidence(log_likelihood, gt, *, new_place_column: bool = True) -> np.ndarray:

@@ -18,6 +18,7 @@ from .metrics import (
     dilate_ground_truth,
     median_confidence,
     precision_recall,
+    recall_at_k,
     top1_accuracy,
 )
 
@@ -68,9 +69,48 @@ def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = 
     return fm
 
 
+#: Descriptor weight when ``descriptor.weight`` is None, per protocol: fused when localising
+#: against a reference map; FAB-MAP alone for loop closure within one run, where the fused
+#: descriptor lowered lip6-outdoor's recall at 100 % precision from 0.922 to 0.76 (README).
+AUTO_DESCRIPTOR_WEIGHT = {"traverses": 1.0, "sequence": 0.0}
+
+
+def descriptor_weight(config: dict, kind: str) -> float:
+    """The fusion weight of the ``descriptor`` section for a protocol (``"traverses"``, ``"sequence"``)."""
+    d = config["descriptor"]
+    if d["name"] in (None, "none"):
+        return 0.0
+    if d["weight"] is None:
+        return AUTO_DESCRIPTOR_WEIGHT[kind]
+    w = float(d["weight"])
+    if not (np.isfinite(w) and w >= 0):
+        raise ValueError(f"descriptor.weight must be >= 0 (or none = by protocol), got {d['weight']!r}")
+    return w
+
+
+def build_descriptor(config: dict, kind: str):
+    """The whole-image descriptor fused with FAB-MAP for a protocol, or None when its weight is 0."""
+    d = config["descriptor"]
+    if descriptor_weight(config, kind) == 0:
+        return None
+    from ..descriptors import make_descriptor
+
+    return make_descriptor(d["name"], **d.get("params", {}))
+
+
+def sequence_velocities(config: dict) -> np.ndarray:
+    """Velocities of the ``sequence`` section (forward only unless ``reverse``)."""
+    from ..sequence import default_velocities
+
+    return default_velocities(reverse=bool(config["sequence"]["reverse"]))
+
+
 def build_detector(fabmap: FabMap, config: dict) -> LoopClosureDetector:
-    """A :class:`LoopClosureDetector` from the ``loop_closure`` section of a configuration."""
+    """A :class:`LoopClosureDetector` from the ``loop_closure``, ``descriptor`` and
+    ``sequence`` sections of a configuration."""
     lc = config["loop_closure"]
+    d = config["descriptor"]
+    seq = config["sequence"]
     return LoopClosureDetector(
         fabmap,
         window=lc["window"],
@@ -86,6 +126,12 @@ def build_detector(fabmap: FabMap, config: dict) -> LoopClosureDetector:
         p_new_place=lc["p_new_place"],
         motion_bias=lc["motion_bias"],
         random_state=config.get("random_state", 0),
+        descriptor_weight=descriptor_weight(config, "sequence"),
+        similarity=d["similarity"],
+        sequence_length=int(seq["length"]),
+        sequence_velocities=sequence_velocities(config),
+        sequence_temperature=float(seq["temperature"]),
+        sequence_contrast_window=seq["contrast_window"],
     )
 
 
@@ -94,6 +140,7 @@ def run_sequence(
     observations: np.ndarray,
     features: Sequence | None = None,
     *,
+    descriptors: np.ndarray | None = None,
     progress: bool = False,
 ) -> list[LoopClosureResult]:
     """Feed a sequence of observations (capture order) through ``detector``.
@@ -103,6 +150,8 @@ def run_sequence(
     observations : ndarray of uint8, shape (n_frames, n_bits)
     features : sequence of Features, optional
         Needed for geometric verification.
+    descriptors : ndarray of shape (n_frames, D), optional
+        Whole-image descriptors, needed when the detector fuses them.
 
     Returns
     -------
@@ -110,12 +159,60 @@ def run_sequence(
     """
     out = []
     for i in progress_bar(range(len(observations)), enabled=progress, desc="loop closure"):
-        out.append(detector.process(observations[i], features=None if features is None else features[i], frame_id=i))
+        out.append(detector.process(observations[i], features=None if features is None else features[i],
+                                    descriptor=None if descriptors is None else descriptors[i], frame_id=i))
     return out
 
 
+def rescore_traverse(
+    log_likelihood: np.ndarray,
+    config: dict,
+    *,
+    map_descriptors: np.ndarray | None = None,
+    query_descriptors: np.ndarray | None = None,
+) -> np.ndarray:
+    """Add descriptor evidence and sequence matching to a traverse's FAB-MAP log-likelihoods.
+
+    The queries are taken in capture order and each row only uses rows before it, exactly
+    as an online run with the same map would (the sequence step is
+    :class:`fabplace.sequence.SequenceMatcher`, pushed row by row).
+
+    Parameters
+    ----------
+    log_likelihood : ndarray of shape (n_query, 1 + n_map)
+        Column 0 = new place.
+    config : dict
+        Uses the ``descriptor`` and ``sequence`` sections.
+    map_descriptors, query_descriptors : ndarray of shape (n, D), optional
+        Needed when the descriptor is fused.
+
+    Returns
+    -------
+    ndarray of shape (n_query, 1 + n_map)
+    """
+    from ..fusion import fuse_descriptor_similarity, similarity_matrix
+    from ..sequence import SequenceMatcher
+
+    ll = np.asarray(log_likelihood, dtype=np.float64)
+    d = config["descriptor"]
+    w = descriptor_weight(config, "traverses")
+    if w > 0:
+        if map_descriptors is None or query_descriptors is None:
+            raise ValueError("descriptor fusion needs the map's and the queries' descriptors")
+        sim = similarity_matrix(query_descriptors, map_descriptors, similarity=d["similarity"])
+        ll = fuse_descriptor_similarity(ll, sim, w)
+    seq = config["sequence"]
+    if int(seq["length"]) > 0:
+        matcher = SequenceMatcher(int(seq["length"]), velocities=sequence_velocities(config),
+                                  temperature=float(seq["temperature"]),
+                                  contrast_window=seq["contrast_window"])
+        ll = np.vstack([matcher.push(row) for row in ll]) if len(ll) else ll
+    return ll
+
+
 def sequence_metrics(
-    results: Sequence[LoopClosureResult], ground_truth: np.ndarray, *, tolerance: int, threshold: float
+    results: Sequence[LoopClosureResult], ground_truth: np.ndarray, *, tolerance: int, threshold: float,
+    recall_at: Sequence[int] = (1, 5, 10),
 ) -> dict[str, Any]:
     """Precision-recall figures of an online run.
 
@@ -128,6 +225,8 @@ def sequence_metrics(
         A detection (i, j) is true if a listed match of i lies within ``tolerance`` frames of j.
     threshold : float
         Acceptance threshold (reported precision and recall at it).
+    recall_at : sequence of int
+        K of the reported Recall@K (``recall_at_K``) over the eligible places.
 
     Returns
     -------
@@ -161,8 +260,10 @@ def sequence_metrics(
     conf = confidence(lp, gt_tol & has[:, None], new_place_column=True)
     conf = np.where(has, conf, np.nan)
     mc = median_confidence(conf)
+    recall = recall_at_k(lp[:, 1:], gt_tol & has[:, None], recall_at)
     return {
         "accuracy": float(top_ok[has].mean()) if has.any() else float("nan"),
+        **{f"recall_at_{k}": v for k, v in recall.items() if k != 1},
         "median_confidence": float(mc["median"]),
         "median_log10_confidence": float(mc["median_log10"]),
         "recall_at_100_precision": float(curve.recall_at_100_precision),

@@ -11,10 +11,14 @@ import numpy as np
 
 from ..datasets import Dataset
 from ..geometry import verify_pair
+from .metrics import dilate_ground_truth, recall_at_k
 from .protocol import (
+    build_descriptor,
+    descriptor_weight,
     build_detector,
     build_fabmap,
     localize_traverse,
+    rescore_traverse,
     run_sequence,
     sequence_metrics,
     traverse_metrics,
@@ -24,9 +28,9 @@ logger = logging.getLogger(__name__)
 
 #: Columns of the human-readable table, in order.
 TABLE_COLUMNS = [
-    "dataset", "tolerance", "recall_at_100_precision", "average_precision",
-    "precision_at_threshold", "recall_at_threshold", "accuracy", "median_confidence",
-    "n_queries", "n_positives", "median_ms_per_query",
+    "dataset", "method", "tolerance", "recall_at_100_precision", "average_precision",
+    "precision_at_threshold", "recall_at_threshold", "accuracy", "recall_at_5", "recall_at_10",
+    "median_confidence", "n_queries", "n_positives", "median_ms_per_query",
 ]
 
 
@@ -35,6 +39,31 @@ def _encode(models, images, progress, desc):
     obs, feats = models.encoder.encode_many(images, progress=progress, desc=desc)
     ms = (time.perf_counter() - t0) * 1e3 / max(len(images), 1)
     return obs, feats, ms
+
+
+def compute_descriptors(descriptor, images, *, progress: bool = False, desc: str = "descriptors") -> np.ndarray:
+    """Whole-image descriptors of image files (or arrays), shape (n_images, D)."""
+    from ..images import read_image
+    from ..progress import progress_bar
+
+    rows = [descriptor.compute(read_image(p) if not isinstance(p, np.ndarray) else p)
+            for p in progress_bar(images, enabled=progress, desc=desc)]
+    return np.vstack(rows) if rows else np.zeros((0, 0))
+
+
+def _method_label(config: dict, kind: str) -> str:
+    d, seq = config["descriptor"], config["sequence"]
+    parts = [config["fabmap"].get("variant", "fabmap1")]
+    w = descriptor_weight(config, kind)
+    if w > 0:
+        parts.append(f"{d['name']} x{w:g}")
+    if int(seq["length"]) > 0:
+        parts.append(f"sequence {int(seq['length'])}")
+    return " + ".join(parts)
+
+
+def _recall_columns(recall: dict) -> dict:
+    return {f"recall_at_{k}": v for k, v in recall.items() if k != 1}
 
 
 def evaluate_dataset(
@@ -46,6 +75,7 @@ def evaluate_dataset(
     progress: bool = False,
     plots: bool = True,
     observations: tuple | None = None,
+    baseline: str | None = None,
 ) -> dict[str, Any]:
     """Run the protocol matching the dataset's kind and write the outputs.
 
@@ -69,6 +99,9 @@ def evaluate_dataset(
     plots : bool
     observations : tuple, optional
         Precomputed ``(map_obs, map_feats, query_obs, query_feats)`` (tests, sweeps).
+    baseline : {"thumbnail"}, optional
+        Also run this baseline (:mod:`fabplace.evaluation.baseline`) in the same run; its
+        figures go to ``metrics.json["baseline"]`` and a row of the table.
 
     Returns
     -------
@@ -85,13 +118,24 @@ def evaluate_dataset(
     lc = config["loop_closure"]
     tol_cfg = config["evaluation"]["match_tolerance_frames"]
     tolerance = int(dataset.match_tolerance_frames if tol_cfg is None else tol_cfg)
+    if tolerance < 0:
+        raise ValueError(f"match tolerance must be >= 0 frames, got {tolerance}")
+    ks = [int(k) for k in config["evaluation"].get("recall_at", [1, 5, 10])]
+    descriptor = build_descriptor(config, dataset.kind)
+    method = _method_label(config, dataset.kind)
     t_start = time.perf_counter()
     rows: list[dict] = []
     metrics: dict[str, Any] = {
         "dataset": dataset.name,
         "kind": dataset.kind,
         "dataset_path": str(dataset.root),
+        "method": method,
         "models": models.source,
+        "adaptation": getattr(models, "adaptation", None),
+        "sequence_length": int(config["sequence"]["length"]),
+        "descriptor": (None if descriptor is None else
+                       {"name": config["descriptor"]["name"], "weight": descriptor_weight(config, dataset.kind),
+                        "similarity": config["descriptor"]["similarity"], "params": descriptor.get_params()}),
         "config": config,
         "platform": {"python": platform.python_version(), "machine": platform.machine()},
     }
@@ -101,14 +145,19 @@ def evaluate_dataset(
         else:
             obs, feats = observations[0], observations[1]
             enc_ms = float("nan")
+        descs = (None if descriptor is None else
+                 compute_descriptors(descriptor, dataset.map_images, progress=progress, desc="descriptors"))
         fabmap = build_fabmap(models.tree, config, models.training_observations)
         detector = build_detector(fabmap, config)
-        results = run_sequence(detector, obs, feats if lc["geometric_verification"] else None, progress=progress)
-        main = sequence_metrics(results, dataset.ground_truth, tolerance=tolerance, threshold=lc["threshold"])
-        strict = sequence_metrics(results, dataset.ground_truth, tolerance=0, threshold=lc["threshold"])
+        results = run_sequence(detector, obs, feats if lc["geometric_verification"] else None,
+                               descriptors=descs, progress=progress)
+        main = sequence_metrics(results, dataset.ground_truth, tolerance=tolerance, threshold=lc["threshold"],
+                                recall_at=ks)
+        strict = sequence_metrics(results, dataset.ground_truth, tolerance=0, threshold=lc["threshold"],
+                                  recall_at=ks)
         ms = np.array([r.inference_ms for r in results])
         for name, m in (("tolerant", main), ("strict", strict)):
-            rows.append({"dataset": dataset.name, "tolerance": m["match_tolerance_frames"],
+            rows.append({"dataset": dataset.name, "method": method, "tolerance": m["match_tolerance_frames"],
                          **{k: v for k, v in m.items() if not k.startswith("_")},
                          "median_ms_per_query": float(np.median(ms)) if ms.size else float("nan")})
         metrics.update({k: v for k, v in main.items() if not k.startswith("_")})
@@ -147,16 +196,26 @@ def evaluate_dataset(
             enc_ms = float("nan")
         fabmap = build_fabmap(models.tree, config, models.training_observations)
         loglik, ms = localize_traverse(fabmap, mobs, qobs, progress=progress)
+        mdesc = qdesc = None
+        if descriptor is not None:
+            mdesc = compute_descriptors(descriptor, dataset.map_images, progress=progress, desc="descriptors (map)")
+            qdesc = compute_descriptors(descriptor, dataset.query_images, progress=progress,
+                                        desc="descriptors (queries)")
+        loglik = rescore_traverse(loglik, config, map_descriptors=mdesc, query_descriptors=qdesc)
+        gt = dilate_ground_truth(dataset.ground_truth, tolerance) if tolerance else dataset.ground_truth
         candidates = None
         if lc["geometric_verification"]:
             candidates = _verify_candidates(loglik, qfeats, mfeats, lc, config.get("random_state", 0))
-        m = traverse_metrics(loglik, dataset.ground_truth, smoothing=config["fabmap"]["smoothing"],
+        m = traverse_metrics(loglik, gt, smoothing=config["fabmap"]["smoothing"],
                              threshold=lc["threshold"], candidates=candidates)
+        recall = recall_at_k(loglik[:, 1:], gt, ks)
         metrics.update({k: v for k, v in m.items() if not k.startswith("_")})
+        metrics["match_tolerance_frames"] = tolerance
+        metrics["recall_at"] = {str(k): v for k, v in recall.items()}
         metrics["median_ms_per_query"] = float(np.median(ms)) if ms.size else float("nan")
         metrics["median_ms_encode_per_image"] = enc_ms
-        rows.append({"dataset": dataset.name, "tolerance": 0,
-                     **{k: v for k, v in m.items() if not k.startswith("_")},
+        rows.append({"dataset": dataset.name, "method": method, "tolerance": tolerance,
+                     **{k: v for k, v in m.items() if not k.startswith("_")}, **_recall_columns(recall),
                      "median_ms_per_query": metrics["median_ms_per_query"]})
         detections = [
             {"query": i, "image": dataset.query_images[i].name, "best_reference": int(m["_best"][i]),
@@ -167,15 +226,35 @@ def evaluate_dataset(
         ]
         write_csv(out / "detections.csv", detections)
         if plots:
-            _plots(out, {"queries": m["_curve"]}, m["_posterior"], dataset.ground_truth, m["_detections"],
+            _plots(out, {"queries": m["_curve"]}, m["_posterior"], gt, m["_detections"],
                    m["_correct"], dataset.name)
     else:  # the loader refuses other kinds already
         raise ValueError(f"unknown dataset kind {dataset.kind!r}")
+    if baseline is not None:
+        b = _run_baseline(baseline, dataset, tolerance, lc["window"], ks, progress)
+        metrics["baseline"] = b
+        rows.append({"dataset": dataset.name, "method": "baseline: " + baseline, "tolerance": tolerance,
+                     "accuracy": b["accuracy"], **{f"recall_at_{k}": v for k, v in b["recall_at"].items()
+                                                   if k != "1"},
+                     "n_queries": b["n_queries"], "n_positives": b["n_positives"]})
     metrics["seconds_total"] = time.perf_counter() - t_start
     write_json(out / "metrics.json", metrics)
     write_csv(out / "metrics.csv", rows)
     (out / "metrics.md").write_text(markdown_table(rows, columns=TABLE_COLUMNS) + "\n")
     return metrics
+
+
+def _run_baseline(name, dataset, tolerance, window, ks, progress) -> dict:
+    from .baseline import BASELINES, baseline_metrics, thumbnail_descriptor
+
+    if name not in BASELINES:
+        raise ValueError(f"unknown baseline {name!r}; choose from {BASELINES}")
+    d = thumbnail_descriptor()
+    mdesc = compute_descriptors(d, dataset.map_images, progress=progress, desc="baseline (map)")
+    qdesc = (compute_descriptors(d, dataset.query_images, progress=progress, desc="baseline (queries)")
+             if dataset.kind == "traverses" else None)
+    return baseline_metrics(dataset.kind, mdesc, qdesc, dataset.ground_truth, tolerance=tolerance,
+                            window=window, recall_at=ks)
 
 
 def _verify_candidates(loglik, qfeats, mfeats, lc, seed) -> np.ndarray:

@@ -1,0 +1,61 @@
+"""Causal sequence alignment (SeqSLAM; ALGORITHMS.md section 18): numba loops only.
+
+The public, validating entry points live in :mod:`fabplace.sequence`.
+"""
+from __future__ import annotations
+
+import numba
+import numpy as np
+
+
+@numba.njit(cache=True, nogil=True)
+def _align_row(Z, last, length, velocities, out_score, out_velocity):
+    """Best-aligned mean of ``Z`` along straight paths ending at row ``last``.
+
+    ``Z`` (n_rows, n_map) holds contrast-normalised scores, 0 where a term does not exist.
+    For every map column j and velocity v the path visits (last - k, round(j - v k)),
+    k = 0..K-1 with K = min(length, last + 1); terms that fall off the map count 0 and the
+    sum is divided by K (the same K for every j, so no column gains from a shorter path).
+    """
+    n_map = Z.shape[1]
+    n_k = min(length, last + 1)
+    for j in range(n_map):
+        best = -np.inf
+        best_v = 0.0
+        for iv in range(velocities.shape[0]):
+            v = velocities[iv]
+            total = 0.0
+            for k in range(n_k):
+                jj = int(np.floor(j - v * k + 0.5))
+                if 0 <= jj < n_map:
+                    total += Z[last - k, jj]
+            if total > best:
+                best = total
+                best_v = v
+        out_score[j] = best / n_k
+        out_velocity[j] = best_v
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _align_all(Z, length, velocities, out_score, out_velocity):
+    for i in numba.prange(Z.shape[0]):
+        _align_row(Z, i, length, velocities, out_score[i], out_velocity[i])
+
+
+@numba.njit(cache=True, nogil=True, parallel=True)
+def _neg_normalized_sad(Q, P, out):
+    """out[i, j] = -sum|Q_i - P_j| / (0.5 (sum|Q_i| + sum|P_j|)), in [-2, 0]; -2 if both are 0."""
+    n_d = Q.shape[1]
+    mq = np.empty(Q.shape[0])
+    mp = np.empty(P.shape[0])
+    for i in range(Q.shape[0]):
+        mq[i] = np.sum(np.abs(Q[i]))
+    for j in range(P.shape[0]):
+        mp[j] = np.sum(np.abs(P[j]))
+    for i in numba.prange(Q.shape[0]):
+        for j in range(P.shape[0]):
+            t = 0.0
+            for d in range(n_d):
+                t += abs(Q[i, d] - P[j, d])
+            den = 0.5 * (mq[i] + mp[j])
+            out[i, j] = -t / den if den > 0.0 else -2.0

@@ -1,0 +1,196 @@
+"""Global-descriptor matching beside FAB-MAP, and the fusion of the two.
+
+FAB-MAP ranks places by words and binarised bits; a whole-image descriptor (the
+patch-normalised thumbnail by default) ranks them by coarse layout, which survives small
+images, few keypoints and illumination change where words do not. The fused per-frame
+log-likelihood keeps FAB-MAP's layout and meaning (column 0 = new place):
+
+    l'(i, 0) = l(i, 0)
+    l'(i, j) = l(i, j) + w * sd_i * z(i, j)
+
+where ``z`` is the query's similarity to place j z-scored over the places, ``sd_i`` the
+spread of FAB-MAP's log-likelihoods over the places for this query and ``w`` the weight.
+The descriptor thus moves a place by ``w`` of FAB-MAP's own typical difference between two
+places per standard deviation of similarity, whatever the vocabulary size; the new place
+gets no descriptor evidence (it has no image), so an unfamiliar query still goes to it
+when FAB-MAP says so. ``w = 0`` is plain FAB-MAP.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ._kernels.sequence import _neg_normalized_sad
+
+__all__ = ["SIMILARITIES", "SPREADS", "DescriptorMap", "fuse_descriptor_similarity", "similarity_matrix"]
+
+
+def _rows(x, name: str) -> np.ndarray:
+    a = np.asarray(x, dtype=np.float64)
+    if a.ndim == 1:
+        a = a[None, :]
+    if a.ndim != 2:
+        raise ValueError(f"{name} must be (n, D) or (D,), got shape {a.shape}")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return a
+
+
+#: Similarity measures between descriptors.
+SIMILARITIES = ("sad", "correlation")
+
+
+def similarity_matrix(queries, places, *, similarity: str = "sad") -> np.ndarray:
+    """Similarity of every query descriptor to every place descriptor.
+
+    Parameters
+    ----------
+    queries : array-like, shape (n_query, D)
+    places : array-like, shape (n_map, D)
+    similarity : {"sad", "correlation"}
+        ``"sad"``: SeqSLAM's sum of absolute differences, divided by the pair's mean
+        absolute value, negated (in [-2, 0]). Plain SAD would make a flat reference (a dark
+        or blank frame, all zeros after patch normalisation) close to every query; the
+        division makes it as far as can be. ``"correlation"``: the mean product, which is
+        the correlation for zero-mean, unit-variance vectors.
+
+    Returns
+    -------
+    ndarray of float64, shape (n_query, n_map)
+        Higher = more similar.
+    """
+    Q = _rows(queries, "queries")
+    P = _rows(places, "places")
+    if similarity not in SIMILARITIES:
+        raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
+    if P.shape[0] and Q.shape[1] != P.shape[1]:
+        raise ValueError(f"descriptor lengths differ: queries {Q.shape[1]}, places {P.shape[1]}")
+    if P.shape[0] == 0:  # an empty map (its length may be unknown yet: shape (0, 0))
+        return np.zeros((Q.shape[0], 0))
+    if similarity == "correlation":
+        return (Q @ P.T) / max(Q.shape[1], 1)
+    out = np.empty((Q.shape[0], P.shape[0]))
+    if out.size and Q.shape[1]:
+        _neg_normalized_sad(np.ascontiguousarray(Q), np.ascontiguousarray(P), out)
+    else:
+        out[:] = 0.0
+    return out
+
+
+class DescriptorMap:
+    """The places' global descriptors, appended in the order places join the map.
+
+    Parameters
+    ----------
+    n_dims : int, optional
+        Descriptor length; taken from the first :meth:`add` when omitted.
+    similarity : {"sad", "correlation"}
+        See :func:`similarity_matrix`.
+    """
+
+    def __init__(self, n_dims: int | None = None, *, similarity: str = "sad"):
+        if similarity not in SIMILARITIES:
+            raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
+        self.n_dims = n_dims
+        self.similarity_name = similarity
+        self._chunks: list[np.ndarray] = []
+        self._matrix: np.ndarray | None = None
+        self._n = 0
+
+    @property
+    def n_places(self) -> int:
+        return self._n
+
+    def add(self, descriptors) -> None:
+        """Append one descriptor (D,) or several (n, D)."""
+        d = _rows(descriptors, "descriptors")
+        if self.n_dims is None:
+            self.n_dims = d.shape[1]
+        elif d.shape[1] != self.n_dims:
+            raise ValueError(f"descriptor has length {d.shape[1]}, the map holds length {self.n_dims}")
+        self._chunks.append(d.copy())
+        self._n += d.shape[0]
+        self._matrix = None
+
+    @property
+    def matrix(self) -> np.ndarray:
+        """All descriptors, shape (n_places, D)."""
+        if self._matrix is None:
+            if not self._chunks:
+                # not cached: a (0, 0) placeholder kept in _chunks would break the next add
+                return np.zeros((0, self.n_dims or 0))
+            self._matrix = np.vstack(self._chunks)
+            self._chunks = [self._matrix]
+        return self._matrix
+
+    def similarity(self, query, n_places: int | None = None) -> np.ndarray:
+        """Similarity of one query (D,) to the first ``n_places`` places (all by default)."""
+        m = self.matrix if n_places is None else self.matrix[:n_places]
+        return similarity_matrix(query, m, similarity=self.similarity_name)[0]
+
+
+#: How the spread of a FAB-MAP row is measured.
+SPREADS = ("mad", "std")
+
+
+def _row_spread(row: np.ndarray, spread: str) -> float:
+    if spread == "std":
+        return float(row.std())
+    # median absolute deviation, scaled to the standard deviation of a normal sample: a few
+    # revisited places far above the bulk do not inflate it
+    med = np.median(row)
+    return 1.4826 * float(np.median(np.abs(row - med)))
+
+
+def fuse_descriptor_similarity(log_likelihood, similarity, weight: float, *, spread: str = "mad") -> np.ndarray:
+    """Add global-descriptor evidence to FAB-MAP log-likelihoods.
+
+    Parameters
+    ----------
+    log_likelihood : array-like, shape (1 + n_map,) or (n_query, 1 + n_map)
+        FAB-MAP log-likelihoods, column 0 = new place.
+    similarity : array-like, shape (n_map,) or (n_query, n_map)
+        Descriptor similarity of the query to each place (higher = closer).
+    weight : float
+        ``w >= 0``; 0 returns the log-likelihoods unchanged.
+    spread : {"mad", "std"}
+        FAB-MAP's spread over the places: the median absolute deviation (robust: when
+        FAB-MAP has a clear peak, the peak does not inflate the descriptor's weight) or
+        the standard deviation.
+
+    Returns
+    -------
+    ndarray of float64, the shape of ``log_likelihood``
+
+    Notes
+    -----
+    A query whose FAB-MAP row has no spread over the places (no words, one place) uses a
+    spread of 1 nat, so the descriptor alone still ranks the places.
+    """
+    from .sequence import contrast_normalize
+
+    ll = np.asarray(log_likelihood, dtype=np.float64)
+    one = ll.ndim == 1
+    L = ll[None, :] if one else ll
+    S = np.asarray(similarity, dtype=np.float64)
+    S = S[None, :] if S.ndim == 1 else S
+    if L.ndim != 2 or S.shape != (L.shape[0], L.shape[1] - 1):
+        raise ValueError(f"similarity of shape {S.shape} does not fit log_likelihood of shape {ll.shape}")
+    if spread not in SPREADS:
+        raise ValueError(f"spread must be one of {SPREADS}, got {spread!r}")
+    if not (np.isfinite(weight) and weight >= 0):
+        raise ValueError(f"descriptor weight must be >= 0; got {weight}")
+    out = L.copy()
+    if weight == 0 or L.shape[1] < 2:
+        return out[0] if one else out
+    places = L[:, 1:]
+    ok = np.isfinite(places)
+    sd = np.ones(L.shape[0])
+    for i in range(L.shape[0]):
+        row = places[i, ok[i]]
+        if row.size >= 2:
+            s = _row_spread(row, spread)
+            if s > 1e-12 * (1.0 + abs(float(np.median(row)))):
+                sd[i] = s
+    z = contrast_normalize(np.where(ok, S, -np.inf))
+    out[:, 1:] = np.where(ok, places + weight * sd[:, None] * z, places)
+    return out[0] if one else out
