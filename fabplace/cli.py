@@ -245,7 +245,15 @@ def _cmd_run_matrices(args, cfg) -> int:
         raise SystemExit("fabplace run: give an image folder or --observations FILE, not both")
     Z = load_observation_matrix(args.observations)
     train = load_observation_matrix(args.train_observations) if args.train_observations else None
-    if args.tree:
+    if getattr(args, "adapt", False):
+        if not args.map_observations or args.tree:
+            raise SystemExit("fabplace run: --adapt learns the tree from --map-observations (the map side); "
+                             "give --map-observations and no --tree")
+        from .chow_liu import ChowLiuTree
+
+        tree = ChowLiuTree().fit(load_observation_matrix(args.map_observations))
+        logger.info("--adapt: Chow-Liu tree learnt from the map observations")
+    elif args.tree:
         tree = _load_tree(args.tree)
     elif train is not None:
         from .chow_liu import ChowLiuTree
@@ -304,7 +312,7 @@ def _cmd_run_matrices(args, cfg) -> int:
         "variant": cfg["fabmap"]["variant"], "model": cfg["fabmap"]["model"],
         "new_place": cfg["fabmap"]["new_place"], "n_queries": int(Z.shape[0]), "n_words": int(tree.n_words_),
         "mode": "map" if args.map_observations else "sequence", "window": window,
-        "sequence_length": seq_len,
+        "sequence_length": seq_len, "adapted": bool(getattr(args, "adapt", False)),
         "median_compare_ms": float(np.median(cmp_ms)) if cmp_ms.size else None,
         "total_seconds": float(result.compare_seconds.sum() + result.add_seconds.sum()),
         "n_best_new_place": int(np.sum(best == 0)),
@@ -325,7 +333,7 @@ def cmd_run(args) -> int:
     cfg = _config(args)
     if _is_matrix_file(getattr(args, "observations", None)):
         return _cmd_run_matrices(args, cfg)
-    for flag in ("train_observations", "map_observations", "tree"):
+    for flag in ("train_observations", "map_observations", "tree", "adapt"):
         if getattr(args, flag, None):
             raise SystemExit(f"fabplace run: --{flag.replace('_', '-')} goes with --observations FILE "
                              "(an observation matrix), not with images")
@@ -392,9 +400,20 @@ def cmd_evaluate(args) -> int:
     cfg = _config(args)
     dataset = load_dataset(args.dataset)
     models = _models(args)
+    if args.adapt:
+        from .training import adapt_models
+
+        if dataset.kind != "traverses":
+            raise SystemExit("fabplace evaluate: --adapt needs a map side known before the queries (a "
+                             f"traverses dataset's reference run); {dataset.name} is a single sequence")
+        if cfg["fabmap"]["new_place"] == "sampled":
+            raise SystemExit("fabplace evaluate: --adapt with --new-place sampled would sample the new place "
+                             "from the map itself; use the mean-field new place")
+        models = adapt_models(models, dataset.map_images, progress=not args.quiet, what="reference run")
     evaluate_dataset(dataset, models, cfg, args.out, progress=not args.quiet, plots=not args.no_plots,
                      baseline=args.baseline)
     print((Path(args.out) / "metrics.md").read_text())
+    print(f"models: {models.source}")
     print(f"outputs in {args.out}: metrics.json, metrics.md, metrics.csv, detections.csv"
           + ("" if args.no_plots else ", pr_curve.png, posterior_matrix.png"))
     return 0
@@ -594,6 +613,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--tolerance", type=int, help="match tolerance in frames (default: the dataset's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--adapt", action="store_true",
+                   help="fit the models to the map: keep the vocabulary, refit the global-descriptor "
+                        "binarizers and the Chow-Liu tree on the reference run (never on the queries)")
     p.add_argument("--baseline", choices=["thumbnail"],
                    help="also run a baseline in the same run and show it beside the method: "
                         "thumbnail = 16x12 grey thumbnail, nearest reference by correlation")
@@ -639,6 +661,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="fixed map observation matrix: score every --observations row against it")
     p.add_argument("--tree", metavar="FILE", help="Chow-Liu tree (.npz from `fabplace tree`, or "
                    "openFABMAP's ChowLiuTree .yml) for --observations")
+    p.add_argument("--adapt", action="store_true",
+                   help="with --map-observations: learn the Chow-Liu tree from the map rows (never the queries)")
     _add_models(p)
     _add_config(p)
     _add_common(p)

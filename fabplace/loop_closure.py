@@ -240,6 +240,8 @@ class LoopClosureDetector:
             frame seen into the map (e.g. before saving it).
         """
         keep = self.excluded_frames if keep is None else int(keep)
+        if keep < 0:
+            raise ValueError(f"keep must be >= 0, got {keep}")
         while len(self._pending) > keep:
             frame_id, obs, feats, desc = self._pending.popleft()
             self.fabmap.add(obs[None, :], frame_ids=[frame_id])
@@ -313,9 +315,11 @@ class LoopClosureDetector:
             desc = np.asarray(descriptor, dtype=np.float64)
             if desc.ndim != 1 or not np.all(np.isfinite(desc)):
                 raise ValueError(f"descriptor must be one finite vector (D,), got shape {desc.shape}")
-            if self._descriptors.n_dims is not None and desc.size != self._descriptors.n_dims:
-                raise ValueError(f"descriptor has length {desc.size}, the map holds length "
-                                 f"{self._descriptors.n_dims}")
+            n_dims = self._descriptors.n_dims
+            if n_dims is None and self._pending:  # frames still queued fix the length too
+                n_dims = self._pending[0][3].size
+            if n_dims is not None and desc.size != n_dims:
+                raise ValueError(f"descriptor has length {desc.size}, the map holds length {n_dims}")
         self.flush()
         n_places = self.fabmap.n_places
         t0 = time.perf_counter()

@@ -39,8 +39,13 @@ from ._kernels.sequence import _align_all, _align_row
 
 __all__ = [
     "default_velocities", "contrast_normalize", "sequence_scores", "sequence_log_likelihood",
-    "SequenceMatcher",
+    "SequenceMatcher", "route_continuity", "ROUTE_CONTINUITY_MIN",
 ]
+
+#: Below this :func:`route_continuity` a run is not treated as a route (evaluate warns when
+#: sequence matching is asked for). Measured on the thumbnails of the shared data: lip6 0.65,
+#: corridor 0.98, nordland (every 10th frame) 0.43; the same frames shuffled 0.01-0.06.
+ROUTE_CONTINUITY_MIN = 0.2
 
 #: Relative speeds tried by default: map frames per query frame, 0.8 to 1.25 in 7 steps.
 DEFAULT_VELOCITIES = (0.8, 0.875, 0.95, 1.0, 1.075, 1.15, 1.25)
@@ -284,3 +289,38 @@ class SequenceMatcher:
         out = sequence_log_likelihood(score, new_term, scale, temperature=self.temperature)
         out[1:][~ok] = -np.inf  # a place this frame was not compared with stays impossible
         return out
+
+
+def route_continuity(descriptors, *, top: int = 5) -> float:
+    """How much a run of frames looks like a route: consecutive frames look alike.
+
+    Parameters
+    ----------
+    descriptors : array-like of float, shape (n_frames, D)
+        Whole-image descriptors in capture order (e.g. thumbnails).
+    top : int, default 5
+        A frame's successor counts as "alike" when it is among the ``top`` frames most
+        similar to it (correlation, the frame itself left out).
+
+    Returns
+    -------
+    float
+        The fraction of frames whose successor is among their ``top`` nearest frames: near 1
+        for a route (sequence matching applies), near ``top / n_frames`` for an unordered
+        collection (it does not). NaN for fewer than ``top + 2`` frames.
+    """
+    X = np.asarray(descriptors, dtype=np.float64)
+    if X.ndim != 2:
+        raise ValueError(f"descriptors must be 2-D (n_frames, D), got shape {X.shape}")
+    n = X.shape[0]
+    if n < top + 2:
+        return float("nan")
+    Xc = X - X.mean(axis=1, keepdims=True)
+    norms = np.linalg.norm(Xc, axis=1, keepdims=True)
+    Xc = Xc / np.where(norms > 0, norms, 1.0)
+    S = Xc @ Xc.T
+    np.fill_diagonal(S, -np.inf)
+    succ = S[np.arange(n - 1), np.arange(1, n)]
+    # rank of the successor = frames strictly more similar than it
+    rank = (S[: n - 1] > succ[:, None]).sum(axis=1)
+    return float(np.mean(rank < top))

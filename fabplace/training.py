@@ -33,12 +33,15 @@ class Models:
         The observations the tree was learnt from (samples for the sampled new place).
     source : str
         Where the models came from (for reports).
+    adaptation : dict or None
+        Set by :func:`adapt_models`: what the binarisers and tree were refitted on.
     """
 
     encoder: ObservationEncoder
     tree: ChowLiuTree
     training_observations: np.ndarray
     source: str
+    adaptation: dict | None = None
 
 
 def train_models(
@@ -142,6 +145,41 @@ def extend_models(
     feats = [ext.extract(img) for img in images] if use_words else [None] * len(images)
     return _fit_tree(encoder, images, feats, smoothing_eps,
                      f"{models.source} words + {observations} groups/tree trained on {len(images)} images")
+
+
+def adapt_models(models: "Models", map_images: Sequence, *, progress: bool = False,
+                 what: str = "map") -> "Models":
+    """Fit the models to the map they serve: same words, binarisers and tree from the map side.
+
+    The vocabulary (and extractor) of ``models`` is kept; the global-descriptor binarizers
+    and the Chow-Liu tree are refitted on ``map_images`` only. Pass the map side (a
+    reference traverse), never the queries: the adapted models must not have seen them.
+
+    Parameters
+    ----------
+    models : Models
+        e.g. the shipped models.
+    map_images : sequence of paths or arrays
+        The images the map is built from.
+    progress : bool
+    what : str
+        How to name the images in reports (e.g. ``"reference run"``).
+
+    Returns
+    -------
+    Models
+        With ``adaptation`` recording what was refitted and on how many images; its
+        ``training_observations`` are the map's own observations (so the sampled new place,
+        which must not see the map, is refused by :func:`fabplace.evaluation.protocol.build_fabmap`
+        callers that check it).
+    """
+    adapted = extend_models(models, map_images, observations=models.encoder.preset, progress=progress)
+    adapted.source = f"{models.source}, adapted to the {what} ({len(map_images)} images)"
+    adapted.adaptation = {
+        "fitted_on": what, "n_images": len(map_images), "kept": "vocabulary" if models.encoder.uses_words else "",
+        "refitted": ["binarizers", "chow_liu_tree"], "base_models": models.source,
+    }
+    return adapted
 
 
 def _fit_tree(encoder, images, feats, smoothing_eps, source) -> "Models":

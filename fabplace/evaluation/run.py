@@ -51,6 +51,26 @@ def compute_descriptors(descriptor, images, *, progress: bool = False, desc: str
     return np.vstack(rows) if rows else np.zeros((0, 0))
 
 
+def extraction_report(models, images, features) -> dict | None:
+    """How local features were extracted for these images (the size-based choice, reported).
+
+    Returns None for observations without visual words.
+    """
+    ext = getattr(models.encoder, "extractor", None)
+    if ext is None or not images:
+        return None
+    from ..images import read_image
+
+    shape = read_image(images[0]).shape
+    counts = [f.n for f in features if f is not None]
+    return {
+        "extractor": ext.name, "image_shape": list(shape[:2]),
+        "upsample_factor": int(ext.upsample_factor(shape)),
+        "median_keypoints_per_image": float(np.median(counts)) if counts else 0.0,
+        "images_without_keypoints": int(sum(c == 0 for c in counts)),
+    }
+
+
 def _method_label(config: dict, kind: str) -> str:
     d, seq = config["descriptor"], config["sequence"]
     parts = [config["fabmap"].get("variant", "fabmap1")]
@@ -164,6 +184,7 @@ def evaluate_dataset(
         metrics["strict"] = {k: v for k, v in strict.items() if not k.startswith("_")}
         metrics["median_ms_per_query"] = float(np.median(ms)) if ms.size else float("nan")
         metrics["median_ms_encode_per_image"] = enc_ms
+        metrics["extraction"] = extraction_report(models, dataset.map_images, feats)
         gv = [r.geometric for r in results if r.geometric is not None]
         metrics["n_geometric_checks"] = len(gv)
         metrics["n_geometric_passed"] = int(sum(g.accepted for g in gv))
@@ -214,6 +235,7 @@ def evaluate_dataset(
         metrics["recall_at"] = {str(k): v for k, v in recall.items()}
         metrics["median_ms_per_query"] = float(np.median(ms)) if ms.size else float("nan")
         metrics["median_ms_encode_per_image"] = enc_ms
+        metrics["extraction"] = extraction_report(models, dataset.map_images, mfeats)
         rows.append({"dataset": dataset.name, "method": method, "tolerance": tolerance,
                      **{k: v for k, v in m.items() if not k.startswith("_")}, **_recall_columns(recall),
                      "median_ms_per_query": metrics["median_ms_per_query"]})
@@ -237,11 +259,31 @@ def evaluate_dataset(
                      "accuracy": b["accuracy"], **{f"recall_at_{k}": v for k, v in b["recall_at"].items()
                                                    if k != "1"},
                      "n_queries": b["n_queries"], "n_positives": b["n_positives"]})
+    if int(config["sequence"]["length"]) > 0:
+        metrics["route_continuity"] = _check_route(dataset, progress)
     metrics["seconds_total"] = time.perf_counter() - t_start
     write_json(out / "metrics.json", metrics)
     write_csv(out / "metrics.csv", rows)
     (out / "metrics.md").write_text(markdown_table(rows, columns=TABLE_COLUMNS) + "\n")
     return metrics
+
+
+def _check_route(dataset, progress) -> dict:
+    """Do the frames form a route? Sequence matching assumes so; warn when they do not."""
+    from ..descriptors import Thumbnail
+    from ..sequence import ROUTE_CONTINUITY_MIN, route_continuity
+
+    out = {}
+    runs = [("map", dataset.map_images)] + ([("query", dataset.query_images)] if dataset.kind == "traverses" else [])
+    for what, images in runs:
+        value = route_continuity(compute_descriptors(Thumbnail(), images, progress=progress,
+                                                     desc=f"route check ({what})"))
+        out[what] = value
+        if not value >= ROUTE_CONTINUITY_MIN:
+            logger.warning("sequence matching assumes a route, but the %s frames of %s do not look like one "
+                           "(route continuity %.2f < %.2f): consider --sequence 0", what, dataset.name, value,
+                           ROUTE_CONTINUITY_MIN)
+    return out
 
 
 def _run_baseline(name, dataset, tolerance, window, ks, progress) -> dict:
