@@ -291,8 +291,11 @@ def _cmd_run_matrices(args, cfg) -> int:
 
         ll = np.where(np.isnan(result.log_likelihood), -np.inf, result.log_likelihood)
         seq_ll = rescore_traverse(ll, {**cfg, "descriptor": {**cfg["descriptor"], "name": "none"}})
+        # places that do not exist yet (-inf) get prior 0: they must not share the smoothing
+        # mass, or the existing hypotheses no longer sum to 1 (as compare_sequence's rows do)
         with np.errstate(invalid="ignore"):
-            post = _posterior(seq_ll, smoothing=cfg["fabmap"]["smoothing"])
+            post = _posterior(seq_ll, np.where(np.isfinite(ll), 0.0, -np.inf),
+                              smoothing=cfg["fabmap"]["smoothing"])
         result.posterior[:] = np.where(np.isfinite(ll), post, result.posterior)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._kernels.sequence import _neg_normalized_sad
+from ._kernels.sequence import _neg_normalized_sad, _neg_normalized_sad_serial
 
 __all__ = ["SIMILARITIES", "SPREADS", "DescriptorMap", "fuse_descriptor_similarity", "similarity_matrix"]
 
@@ -70,7 +70,8 @@ def similarity_matrix(queries, places, *, similarity: str = "sad") -> np.ndarray
         return (Q @ P.T) / max(Q.shape[1], 1)
     out = np.empty((Q.shape[0], P.shape[0]))
     if out.size and Q.shape[1]:
-        _neg_normalized_sad(np.ascontiguousarray(Q), np.ascontiguousarray(P), out)
+        kernel = _neg_normalized_sad if Q.shape[0] >= 8 else _neg_normalized_sad_serial
+        kernel(np.ascontiguousarray(Q), np.ascontiguousarray(P), out)
     else:
         out[:] = 0.0
     return out

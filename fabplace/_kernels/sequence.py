@@ -42,20 +42,39 @@ def _align_all(Z, length, velocities, out_score, out_velocity):
         _align_row(Z, i, length, velocities, out_score[i], out_velocity[i])
 
 
+@numba.njit(cache=True, nogil=True)
+def _abs_sums(X):
+    out = np.empty(X.shape[0])
+    for i in range(X.shape[0]):
+        out[i] = np.sum(np.abs(X[i]))
+    return out
+
+
+@numba.njit(cache=True, nogil=True)
+def _sad_row(q, mq, P, mp, out_row):
+    """out_row[j] = -sum|q - P_j| / (0.5 (sum|q| + sum|P_j|)), in [-2, 0]; -2 if both are 0."""
+    for j in range(P.shape[0]):
+        t = 0.0
+        for d in range(q.shape[0]):
+            t += abs(q[d] - P[j, d])
+        den = 0.5 * (mq + mp[j])
+        out_row[j] = -t / den if den > 0.0 else -2.0
+
+
 @numba.njit(cache=True, nogil=True, parallel=True)
 def _neg_normalized_sad(Q, P, out):
-    """out[i, j] = -sum|Q_i - P_j| / (0.5 (sum|Q_i| + sum|P_j|)), in [-2, 0]; -2 if both are 0."""
-    n_d = Q.shape[1]
-    mq = np.empty(Q.shape[0])
-    mp = np.empty(P.shape[0])
-    for i in range(Q.shape[0]):
-        mq[i] = np.sum(np.abs(Q[i]))
-    for j in range(P.shape[0]):
-        mp[j] = np.sum(np.abs(P[j]))
+    """Normalised SAD of every query row against every place row (parallel over queries)."""
+    mq = _abs_sums(Q)
+    mp = _abs_sums(P)
     for i in numba.prange(Q.shape[0]):
-        for j in range(P.shape[0]):
-            t = 0.0
-            for d in range(n_d):
-                t += abs(Q[i, d] - P[j, d])
-            den = 0.5 * (mq[i] + mp[j])
-            out[i, j] = -t / den if den > 0.0 else -2.0
+        _sad_row(Q[i], mq[i], P, mp, out[i])
+
+
+@numba.njit(cache=True, nogil=True)
+def _neg_normalized_sad_serial(Q, P, out):
+    """The same, on one thread: a single online query is not worth waking a thread pool
+    (on a loaded machine the pool's start-up cost 100x the work)."""
+    mq = _abs_sums(Q)
+    mp = _abs_sums(P)
+    for i in range(Q.shape[0]):
+        _sad_row(Q[i], mq[i], P, mp, out[i])
