@@ -40,9 +40,9 @@ DEFAULT_CONFIG: dict[str, Any] = {
         # "thumbnail" (SeqSLAM's patch-normalised 64x32 thumbnail) or "none"
         "name": "thumbnail",
         # w: a place moves by w x FAB-MAP's spread over places per standard deviation of
-        # descriptor similarity (0 = FAB-MAP alone). None = by protocol: 1 when localising
-        # against a reference map (traverses), 0 for loop closure within one run (README:
-        # measured on every shared dataset)
+        # descriptor similarity (0 = FAB-MAP alone). None = by protocol: 2 when localising
+        # against a reference map (traverses), 0 for loop closure within one run
+        # (evaluation.protocol.AUTO_DESCRIPTOR_WEIGHT; measured on every shared dataset)
         "weight": None,
         # "sad" (SeqSLAM's sum of absolute differences, normalised) or "correlation"
         "similarity": "sad",

@@ -47,10 +47,33 @@ def test_lip6_outdoor_loop_closure(models, tmp_path):
 
 def test_corridor_traverse_localisation(models, tmp_path):
     ds = _dataset("corridor")
-    m = evaluate_dataset(ds, models, resolve_config(), tmp_path, plots=False)
-    # measured: top-1 0.387, AP 0.176 with models trained on lip6 only (words-only bundle
-    # 0.225 / 0.128; openFABMAP peer 0.25 / 0.09, DBoW3 0.46 / 0.31)
-    assert m["accuracy"] >= 0.34
+    m = evaluate_dataset(ds, models, resolve_config(), tmp_path, plots=False, baseline="thumbnail")
+    # measured: top-1 0.568 with the thumbnail fused (FAB-MAP alone 0.387, models trained
+    # on lip6 only; thumbnail baseline 0.270; openFABMAP peer 0.25, DBoW3 0.46)
+    assert m["accuracy"] >= 0.55
+    assert m["accuracy"] >= 1.8 * m["baseline"]["accuracy"]
+    assert m["recall_at"]["5"] >= 0.8
     assert m["average_precision"] >= 0.15
     assert m["n_queries"] == 111 and m["n_positives"] == 111
+    assert m["descriptor"]["name"] == "thumbnail" and m["sequence_length"] == 0
     assert np.isfinite(m["median_log10_confidence"])
+
+
+def test_corridor_sequence_matching(models, tmp_path):
+    ds = _dataset("corridor")
+    cfg = resolve_config(["sequence.length=20", "loop_closure.geometric_verification=false"])
+    m = evaluate_dataset(ds, models, cfg, tmp_path, plots=False)
+    # measured: top-1 0.874, Recall@5 1.000 (single image: 0.568)
+    assert m["accuracy"] >= 0.84
+    assert m["recall_at"]["5"] >= 0.95
+    assert m["sequence_length"] == 20 and m["route_continuity"]["map"] > 0.9
+
+
+def test_lip6_outdoor_sequence_matching(models, tmp_path):
+    ds = _dataset("lip6-outdoor")
+    m = evaluate_dataset(ds, models, resolve_config(["sequence.length=20"]), tmp_path, plots=False)
+    # measured: recall@100%P 0.947, AP 0.947, top-1 0.988 (single image 0.922 / 0.922 / 0.847)
+    assert m["recall_at_100_precision"] >= 0.93
+    assert m["average_precision"] >= 0.93
+    assert m["accuracy"] >= 0.97
+    assert m["precision_at_threshold"] >= 0.99

@@ -69,10 +69,13 @@ def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = 
     return fm
 
 
-#: Descriptor weight when ``descriptor.weight`` is None, per protocol: fused when localising
-#: against a reference map; FAB-MAP alone for loop closure within one run, where the fused
-#: descriptor lowered lip6-outdoor's recall at 100 % precision from 0.922 to 0.76 (README).
-AUTO_DESCRIPTOR_WEIGHT = {"traverses": 1.0, "sequence": 0.0}
+#: Descriptor weight when ``descriptor.weight`` is None, per protocol. Against a reference
+#: map: w = 2, the weight with the largest worst-case gain over the thumbnail baseline on the
+#: shared traverse sets (top-1 / baseline: corridor 2.10 and nordland 2.67 at w = 2, 2.20 and
+#: 1.81 at w = 1, 2.10 and 0.81 at w = 0.5). Loop closure within one run: FAB-MAP alone, since
+#: the fused descriptor lowered lip6-outdoor's recall at 100 % precision from 0.922 to 0.892
+#: (w = 0.5) and 0.758 (w = 1). See docs/generalisation.md.
+AUTO_DESCRIPTOR_WEIGHT = {"traverses": 2.0, "sequence": 0.0}
 
 
 def descriptor_weight(config: dict, kind: str) -> float:
