@@ -2,8 +2,8 @@
 
 For each map size, one online step is timed on the same query: the exact FAB-MAP 1.0
 ``compare`` (the baseline of the ratios, V = 1000 synthetic words, bench_fabmap2's
-generator), the thumbnail similarity to every place (normalised SAD and correlation over
-2048 values), the fusion, and ``SequenceMatcher.push`` for L = 10 and 20 (7 velocities).
+generator), the thumbnail similarity to every place through ``DescriptorMap`` (the online path:
+normalised SAD and correlation over 2048 values), the fusion, and ``SequenceMatcher.push`` for L = 10 and 20 (7 velocities).
 Medians of the repeats, on 1 numba thread (the online setting)::
 
     python benchmarks/bench_sequence.py [--places 1000 10000] [--repeats 30] [--json out.json]
@@ -23,7 +23,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_fabmap2 import places, popularity, synthetic_tree  # noqa: E402
 
 from fabplace.fabmap import FabMap  # noqa: E402
-from fabplace.fusion import fuse_descriptor_similarity, similarity_matrix  # noqa: E402
+from fabplace.fusion import DescriptorMap, fuse_descriptor_similarity  # noqa: E402
 from fabplace.sequence import SequenceMatcher  # noqa: E402
 
 V = 1000
@@ -50,12 +50,14 @@ def bench(n_places, repeats, rng):
     desc = rng.normal(size=(n_places, D))
     q = desc[0] + 0.5 * rng.normal(size=D)
     ll = fm.compare(z)[0]
-    sim = similarity_matrix(q, desc)[0]
+    sad_map, corr_map = DescriptorMap(similarity="sad"), DescriptorMap(similarity="correlation")
+    sad_map.add(desc)
+    corr_map.add(desc)
+    sim = sad_map.similarity(q)
     row = {"places": n_places}
     row["fabmap_compare_ms"] = 1e3 * _median_seconds(lambda: fm.compare(z), repeats)
-    row["sad_similarity_ms"] = 1e3 * _median_seconds(lambda: similarity_matrix(q, desc), repeats)
-    row["correlation_similarity_ms"] = 1e3 * _median_seconds(
-        lambda: similarity_matrix(q, desc, similarity="correlation"), repeats)
+    row["sad_similarity_ms"] = 1e3 * _median_seconds(lambda: sad_map.similarity(q), repeats)
+    row["correlation_similarity_ms"] = 1e3 * _median_seconds(lambda: corr_map.similarity(q), repeats)
     row["fusion_ms"] = 1e3 * _median_seconds(lambda: fuse_descriptor_similarity(ll, sim, 1.0), repeats)
     for L in (10, 20):
         sm = SequenceMatcher(L)

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._kernels.sequence import _neg_normalized_sad, _neg_normalized_sad_serial
+from ._kernels.sequence import _abs_sums, _neg_normalized_sad, _neg_normalized_sad_serial
 
 __all__ = ["SIMILARITIES", "SPREADS", "DescriptorMap", "fuse_descriptor_similarity", "similarity_matrix"]
 
@@ -64,14 +64,22 @@ def similarity_matrix(queries, places, *, similarity: str = "sad") -> np.ndarray
         raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
     if P.shape[0] and Q.shape[1] != P.shape[1]:
         raise ValueError(f"descriptor lengths differ: queries {Q.shape[1]}, places {P.shape[1]}")
+    return _similarity(Q, P, similarity)
+
+
+def _similarity(Q: np.ndarray, P: np.ndarray, similarity: str, p_abs: np.ndarray | None = None) -> np.ndarray:
+    """:func:`similarity_matrix` on validated float64 arrays; ``p_abs`` = sum |P_j| if known."""
     if P.shape[0] == 0:  # an empty map (its length may be unknown yet: shape (0, 0))
         return np.zeros((Q.shape[0], 0))
     if similarity == "correlation":
         return (Q @ P.T) / max(Q.shape[1], 1)
     out = np.empty((Q.shape[0], P.shape[0]))
     if out.size and Q.shape[1]:
+        Q, P = np.ascontiguousarray(Q), np.ascontiguousarray(P)
+        if p_abs is None:
+            p_abs = _abs_sums(P)
         kernel = _neg_normalized_sad if Q.shape[0] >= 8 else _neg_normalized_sad_serial
-        kernel(np.ascontiguousarray(Q), np.ascontiguousarray(P), out)
+        kernel(Q, P, _abs_sums(Q), np.ascontiguousarray(p_abs), out)
     else:
         out[:] = 0.0
     return out
@@ -93,8 +101,9 @@ class DescriptorMap:
             raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
         self.n_dims = n_dims
         self.similarity_name = similarity
-        self._chunks: list[np.ndarray] = []
-        self._matrix: np.ndarray | None = None
+        # amortised growth (capacity doubles): an online map gains one place per frame
+        self._buf = np.zeros((0, n_dims or 0))
+        self._abs = np.zeros(0)  # sum |descriptor| per place, for the normalised SAD
         self._n = 0
 
     @property
@@ -108,25 +117,31 @@ class DescriptorMap:
             self.n_dims = d.shape[1]
         elif d.shape[1] != self.n_dims:
             raise ValueError(f"descriptor has length {d.shape[1]}, the map holds length {self.n_dims}")
-        self._chunks.append(d.copy())
-        self._n += d.shape[0]
-        self._matrix = None
+        need = self._n + d.shape[0]
+        if need > self._buf.shape[0] or self._buf.shape[1] != self.n_dims:
+            cap = max(need, 2 * self._buf.shape[0], 16)
+            buf = np.zeros((cap, self.n_dims))
+            absum = np.zeros(cap)
+            if self._n:
+                buf[: self._n] = self._buf[: self._n]
+                absum[: self._n] = self._abs[: self._n]
+            self._buf, self._abs = buf, absum
+        self._buf[self._n : need] = d
+        self._abs[self._n : need] = _abs_sums(np.ascontiguousarray(d))
+        self._n = need
 
     @property
     def matrix(self) -> np.ndarray:
-        """All descriptors, shape (n_places, D)."""
-        if self._matrix is None:
-            if not self._chunks:
-                # not cached: a (0, 0) placeholder kept in _chunks would break the next add
-                return np.zeros((0, self.n_dims or 0))
-            self._matrix = np.vstack(self._chunks)
-            self._chunks = [self._matrix]
-        return self._matrix
+        """All descriptors, shape (n_places, D) (a view; do not modify)."""
+        return self._buf[: self._n] if self._n else np.zeros((0, self.n_dims or 0))
 
     def similarity(self, query, n_places: int | None = None) -> np.ndarray:
         """Similarity of one query (D,) to the first ``n_places`` places (all by default)."""
-        m = self.matrix if n_places is None else self.matrix[:n_places]
-        return similarity_matrix(query, m, similarity=self.similarity_name)[0]
+        n = self._n if n_places is None else min(int(n_places), self._n)
+        q = _rows(query, "query")
+        if n and q.shape[1] != self.n_dims:
+            raise ValueError(f"descriptor lengths differ: query {q.shape[1]}, places {self.n_dims}")
+        return _similarity(q, self._buf[:n], self.similarity_name, self._abs[:n])[0]
 
 
 #: How the spread of a FAB-MAP row is measured.

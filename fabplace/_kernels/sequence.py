@@ -44,9 +44,14 @@ def _align_all(Z, length, velocities, out_score, out_velocity):
 
 @numba.njit(cache=True, nogil=True)
 def _abs_sums(X):
+    """sum |X_i| per row, summed in the same order as :func:`_sad_row` sums differences (so a
+    zero place against any query gives exactly -2)."""
     out = np.empty(X.shape[0])
     for i in range(X.shape[0]):
-        out[i] = np.sum(np.abs(X[i]))
+        t = 0.0
+        for d in range(X.shape[1]):
+            t += abs(X[i, d])
+        out[i] = t
     return out
 
 
@@ -62,19 +67,16 @@ def _sad_row(q, mq, P, mp, out_row):
 
 
 @numba.njit(cache=True, nogil=True, parallel=True)
-def _neg_normalized_sad(Q, P, out):
-    """Normalised SAD of every query row against every place row (parallel over queries)."""
-    mq = _abs_sums(Q)
-    mp = _abs_sums(P)
+def _neg_normalized_sad(Q, P, q_abs, p_abs, out):
+    """Normalised SAD of every query row against every place row (parallel over queries);
+    ``q_abs``, ``p_abs``: the rows' sums of absolute values."""
     for i in numba.prange(Q.shape[0]):
-        _sad_row(Q[i], mq[i], P, mp, out[i])
+        _sad_row(Q[i], q_abs[i], P, p_abs, out[i])
 
 
 @numba.njit(cache=True, nogil=True)
-def _neg_normalized_sad_serial(Q, P, out):
+def _neg_normalized_sad_serial(Q, P, q_abs, p_abs, out):
     """The same, on one thread: a single online query is not worth waking a thread pool
     (on a loaded machine the pool's start-up cost 100x the work)."""
-    mq = _abs_sums(Q)
-    mp = _abs_sums(P)
     for i in range(Q.shape[0]):
-        _sad_row(Q[i], mq[i], P, mp, out[i])
+        _sad_row(Q[i], q_abs[i], P, p_abs, out[i])
