@@ -11,9 +11,7 @@ Medians of the repeats, on 1 numba thread (the online setting)::
 import argparse
 import json
 import platform
-import statistics
 import sys
-import time
 from pathlib import Path
 
 import numba
@@ -21,6 +19,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_fabmap2 import places, popularity, synthetic_tree  # noqa: E402
+from bench_stages import timeit as _median_seconds  # noqa: E402  (median of repeats after a warm-up)
 
 from fabplace.fabmap import FabMap  # noqa: E402
 from fabplace.fusion import DescriptorMap, fuse_descriptor_similarity  # noqa: E402
@@ -28,16 +27,6 @@ from fabplace.sequence import SequenceMatcher  # noqa: E402
 
 V = 1000
 D = 64 * 32
-
-
-def _median_seconds(fn, repeats):
-    fn()  # warm-up (JIT)
-    out = []
-    for _ in range(repeats):
-        t0 = time.perf_counter()
-        fn()
-        out.append(time.perf_counter() - t0)
-    return statistics.median(out)
 
 
 def bench(n_places, repeats, rng):
