@@ -46,12 +46,83 @@ def _list_images(paths) -> list[Path]:
     return out
 
 
-def _training_images(paths, frames: str | None) -> list[Path]:
+def _frame_range(text: str | None, n: int, flag: str) -> slice:
+    """``A:B`` (either end optional, Python slice semantics) over ``n`` items; empty ranges refused."""
+    if not text:
+        return slice(None)
+    a, sep, b = text.partition(":")
+    try:
+        start, stop = int(a) if a.strip() else None, int(b) if b.strip() else None
+    except ValueError:
+        raise SystemExit(f"fabplace: {flag} {text}: expected A:B with integers, e.g. 0:460") from None
+    if not sep:
+        raise SystemExit(f"fabplace: {flag} {text}: expected A:B (images A..B-1), e.g. 0:460")
+    chosen = range(n)[slice(start, stop)]
+    if len(chosen) == 0:
+        raise SystemExit(f"fabplace: {flag} {text} selects no images out of {n} (A:B takes images A..B-1, "
+                         "so A must be below B and below the number of images)")
+    return slice(start, stop)
+
+
+def _training_images(paths, frames: str | None, flag: str = "--frames") -> list[Path]:
     images = _list_images(paths)
-    if frames:
-        a, _, b = frames.partition(":")
-        images = images[int(a or 0): int(b) if b else None]
-    return images
+    return images[_frame_range(frames, len(images), flag)]
+
+
+def _output_dir(path, flag: str = "--out") -> Path:
+    """Create the output folder ``path`` now, before any work, or stop with a one-line reason."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"fabplace: {flag} {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SystemExit(f"fabplace: {flag} {out}: cannot create the output folder ({exc.strerror or exc})") from None
+    _probe_writable(out, f"fabplace: {flag} {out}: the output folder is not writable")
+    return out
+
+
+def _probe_writable(folder: Path, message: str) -> None:
+    """Create and remove a file in ``folder``: os.access says yes to root even on /proc."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder, prefix=".fabplace-probe-"):
+            pass
+    except OSError as exc:
+        raise SystemExit(f"{message} ({exc.strerror or exc})") from None
+
+
+def _output_file(path, flag: str = "--out") -> Path:
+    """Check that the file ``path`` can be written (its folder is created now), before any work."""
+    out = Path(path)
+    if out.is_dir():
+        raise SystemExit(f"fabplace: {flag} {out} is a folder; give a file name")
+    parent = out.parent
+    if parent.exists() and not parent.is_dir():
+        raise SystemExit(f"fabplace: {flag} {out}: {parent} is not a folder")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SystemExit(f"fabplace: {flag} {out}: cannot create {parent} ({exc.strerror or exc})") from None
+    _probe_writable(parent, f"fabplace: {flag} {out}: cannot write in {parent}")
+    return out
+
+
+#: Output paths of each command, checked before the work starts: (attribute, flag, is_folder).
+_OUTPUTS = {
+    "demo": [("out", "--out", True)], "evaluate": [("out", "--out", True)], "run": [("out", "--out", True)],
+    "train": [("out", "--out", True)], "compact": [("out", "--out", True)],
+    "features": [("out", "--out", False)], "vocab": [("out", "--out", False)],
+    "tree": [("out", "--out", False), ("observations_out", "--observations-out", False)],
+}
+
+
+def _check_outputs(args) -> None:
+    for attr, flag, is_folder in _OUTPUTS.get(args.command, []):
+        value = getattr(args, attr, None)
+        if value:
+            (_output_dir if is_folder else _output_file)(value, flag)
 
 
 def _config(args) -> dict:
@@ -82,14 +153,14 @@ def _models(args):
     observations = getattr(args, "observations", None)
     binarization = getattr(args, "binarization", None) or "quantile_onehot"
     if getattr(args, "train", None):
-        images = _training_images(args.train, getattr(args, "train_frames", None))
+        images = _training_images(args.train, getattr(args, "train_frames", None), "--train-frames")
         logger.info("training models (%s) on %d images", observations or "bow", len(images))
         return train_models(images, observations=observations or "bow", binarization=binarization,
                             extractor=args.extractor, n_words=args.n_words,
                             random_state=args.seed, progress=not args.quiet)
     models = load_models(getattr(args, "models", None) or None, getattr(args, "models_name", "default"))
     if getattr(args, "train_groups", None):
-        images = _training_images(args.train_groups, getattr(args, "train_frames", None))
+        images = _training_images(args.train_groups, getattr(args, "train_frames", None), "--train-frames")
         return extend_models(models, images, observations=observations or models.encoder.preset,
                              binarization=binarization, progress=not args.quiet)
     if observations and observations != models.encoder.preset:
@@ -212,9 +283,7 @@ def cmd_tree(args) -> int:
 
         X = load_observation_matrix(args.observations)
         images = []
-        if args.frames:
-            a, _, b = args.frames.partition(":")
-            X = X[int(a or 0): int(b) if b else None]
+        X = X[_frame_range(args.frames, X.shape[0], "--frames")]
     else:
         if not args.images or not args.encoder:
             raise SystemExit("fabplace tree: needs training images and --encoder, or --observations FILE")
@@ -509,6 +578,23 @@ def _cmd_evaluate_hierarchical(args) -> int:
     return 0
 
 
+def cmd_config(args) -> int:
+    from .config import describe_config, resolve_config
+
+    if args.set:
+        cfg = resolve_config(list(args.set))
+        print(json.dumps(cfg, indent=2))
+        return 0
+    rows = describe_config()
+    if args.json:
+        print(json.dumps(rows, indent=2))
+        return 0
+    width = max(len(r["key"]) for r in rows)
+    for r in rows:
+        print(f"{r['key']:<{width}}  default {json.dumps(r['default'])}; {r['accepts']}\n{'':<{width}}  {r['help']}")
+    return 0
+
+
 def cmd_demo(args) -> int:
     from importlib import resources
 
@@ -534,6 +620,25 @@ def cmd_demo(args) -> int:
 
 
 # ---------------------------------------------------------------------------- parser
+def _int_at_least(low: int):
+    """An argparse type: an integer >= ``low`` (argparse turns the error into a usage line)."""
+    def parse(text: str) -> int:
+        try:
+            value = int(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}, got {value}")
+        return value
+
+    parse.__name__ = f"integer >= {low}"
+    return parse
+
+
+_NONNEG_INT = _int_at_least(0)
+_POS_INT = _int_at_least(1)
+
+
 def _add_common(p):
     p.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv for debug)")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress bars, warnings only")
@@ -548,8 +653,8 @@ def _add_models(p, *, train=True):
                        "folders / datasets first instead of using --models")
         p.add_argument("--train-frames", metavar="A:B", help="use only training images A..B-1 (sorted order)")
         p.add_argument("--extractor", choices=["sift", "orb"], default="sift", help="features for --train")
-        p.add_argument("--n-words", type=int, default=1500, help="vocabulary size for --train")
-        p.add_argument("--seed", type=int, default=0, help="random seed for --train")
+        p.add_argument("--n-words", type=_int_at_least(2), default=1500, help="vocabulary size for --train")
+        p.add_argument("--seed", type=_NONNEG_INT, default=0, help="random seed for --train")
         p.add_argument("--observations", metavar="PRESET",
                        help="what an observation is made of: bow, colour, edge, gist, hog, fs or a "
                             "'+' combination such as bow+colour+edge (default: what --models encode)")
@@ -564,10 +669,10 @@ def _add_config(p):
     p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
                    help="override a configuration value, e.g. --set loop_closure.threshold=0.99 "
                         "(repeatable; see fabplace/config.py)")
-    p.add_argument("--window", type=int, help="frames excluded from the hypotheses (default 40)")
+    p.add_argument("--window", type=_NONNEG_INT, help="frames excluded from the hypotheses (default 40)")
     p.add_argument("--new-place", choices=["mean_field", "sampled"], help="new-place model")
     p.add_argument("--no-geometric", action="store_true", help="turn off geometric verification")
-    p.add_argument("--sequence", type=int, metavar="L",
+    p.add_argument("--sequence", type=_NONNEG_INT, metavar="L",
                    help="sequence matching: score each frame by the best-aligned run of its last L "
                         "frames (causal, SeqSLAM-style; route data only). 0 = single images (default)")
     p.add_argument("--variant", choices=VARIANTS,
@@ -583,11 +688,11 @@ def _add_compact_options(p, *, seed=True):
                    help="global descriptor (default: gist)")
     p.add_argument("--method", default="spectral", choices=["spectral", "som", "downsample"],
                    help="clustering (default: spectral); downsample = keep every k-th image")
-    p.add_argument("--n-clusters", type=int, help="clusters n_c (default: 5%% of the map images)")
+    p.add_argument("--n-clusters", type=_POS_INT, help="clusters n_c (default: 5%% of the map images)")
     p.add_argument("--metric", default="euclidean", choices=["euclidean", "cosine", "correlation"],
                    help="distance for clustering and localisation (default: euclidean)")
     if seed:  # `evaluate` already has --seed (for --train)
-        p.add_argument("--seed", type=int, default=0, help="random seed (default: 0)")
+        p.add_argument("--seed", type=_NONNEG_INT, default=0, help="random seed (default: 0)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -608,13 +713,24 @@ def build_parser() -> argparse.ArgumentParser:
     _add_common(p)
     p.set_defaults(func=cmd_demo)
 
+    p = sub.add_parser("config", help="list every configuration key (--set SECTION.KEY=VALUE), its type and default",
+                       description="List the configuration keys that --set SECTION.KEY=VALUE accepts, with "
+                                   "their types, ranges and defaults. Booleans accept true/false, on/off, "
+                                   "yes/no, 1/0. With --set, print the resolved configuration instead.",
+                       epilog="e.g. fabplace config --set loop_closure.motion_model=on --set sequence.length=20")
+    p.add_argument("--json", action="store_true", help="print the keys as JSON")
+    p.add_argument("--set", action="append", metavar="SECTION.KEY=VALUE",
+                   help="resolve these overrides and print the whole configuration as JSON")
+    _add_common(p)
+    p.set_defaults(func=cmd_config)
+
     p = sub.add_parser("evaluate", help="accuracy / precision-recall on a dataset in layout v1",
                        description="Evaluate on a dataset folder (layout v1: dataset.json + images + "
                                    "ground truth). Sequences: online loop closure with a window; traverses: "
                                    "queries localised against the reference run.")
     p.add_argument("dataset", help="dataset folder")
     p.add_argument("--out", required=True, help="output folder")
-    p.add_argument("--tolerance", type=int, help="match tolerance in frames (default: the dataset's)")
+    p.add_argument("--tolerance", type=_NONNEG_INT, help="match tolerance in frames (default: the dataset's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
     p.add_argument("--adapt", action="store_true",
                    help="fit the models to the map: keep the vocabulary, refit the global-descriptor "
@@ -626,7 +742,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="localise the queries in a compact map of global descriptors (coarse: nearest "
                         "cluster representative, fine: nearest image inside) against flat nearest neighbour; "
                         "options below")
-    p.add_argument("--top-k-clusters", type=int, default=1, help="with --hierarchical: clusters searched (default 1)")
+    p.add_argument("--top-k-clusters", type=_POS_INT, default=1, help="with --hierarchical: clusters searched (default 1)")
     _add_compact_options(p, seed=False)
     _add_models(p)
     _add_config(p)
@@ -675,7 +791,7 @@ def build_parser() -> argparse.ArgumentParser:
                        description="Localise one image against a map written by `fabplace run`.")
     p.add_argument("image")
     p.add_argument("--map", required=True, help="map.npz from `fabplace run`")
-    p.add_argument("--top", type=int, default=5, help="places to list")
+    p.add_argument("--top", type=_POS_INT, default=5, help="places to list (>= 1)")
     _add_models(p, train=False)
     _add_common(p)
     p.set_defaults(func=cmd_query)
@@ -694,11 +810,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", required=True, help="NAME.encoder.npz")
     p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
     p.add_argument("--extractor", choices=["sift", "orb"], default="sift")
-    p.add_argument("--n-words", type=int, default=1500)
+    p.add_argument("--n-words", type=_int_at_least(2), default=1500)
     p.add_argument("--algorithm", choices=["minibatch", "hierarchical"], default="minibatch",
                    help="SIFT vocabularies: MiniBatchKMeans (default) or a k-means tree, much faster for "
                         "thousands of words (1M descriptors -> 10k words in about 4 min)")
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--seed", type=_NONNEG_INT, default=0)
     _add_common(p)
     p.set_defaults(func=cmd_vocab)
 
@@ -729,8 +845,8 @@ def build_parser() -> argparse.ArgumentParser:
                    default="quantile_onehot")
     p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
     p.add_argument("--extractor", choices=["sift", "orb"], default="sift")
-    p.add_argument("--n-words", type=int, default=1500)
-    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--n-words", type=_int_at_least(2), default=1500)
+    p.add_argument("--seed", type=_NONNEG_INT, default=0)
     _add_common(p)
     p.set_defaults(func=cmd_train)
     return parser
@@ -752,10 +868,17 @@ def main(argv=None) -> int:
     from .exceptions import FabplaceError
 
     try:
+        # output paths are checked (and folders created) before any work: a bad --out must not
+        # be found only after an hour of encoding
+        _check_outputs(args)
         return int(args.func(args) or 0)
-    except (FabplaceError, ValueError) as exc:
-        # bad input (files, parameters) is reported in one line; -vv shows the traceback
+    except (FabplaceError, ValueError, OSError) as exc:
+        # bad input (files, parameters) and failing disks are reported in one line; -vv shows
+        # the traceback
         if args.verbose > 1:
             raise
         print(f"fabplace {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print(f"fabplace {args.command}: interrupted", file=sys.stderr)
+        return 130

@@ -1,6 +1,6 @@
 import pytest
 
-from fabplace.config import DEFAULT_CONFIG, merge_config, parse_override, resolve_config
+from fabplace.config import ConfigError, DEFAULT_CONFIG, merge_config, parse_override, resolve_config
 
 
 def test_override_parses_json_values():
@@ -20,11 +20,11 @@ def test_defaults_not_mutated():
 
 
 def test_unknown_key_refused():
-    with pytest.raises(KeyError, match="unknown configuration key"):
+    with pytest.raises(ConfigError, match="unknown configuration key.*did you mean loop_closure.window"):
         resolve_config(["loop_closure.windw=3"])
     with pytest.raises(ValueError, match="section.key=value"):
         parse_override("loop_closure.window")
-    with pytest.raises(TypeError):
+    with pytest.raises(ConfigError, match="is a section, not a value"):
         merge_config(DEFAULT_CONFIG, {"fabmap": 3})
 
 
