@@ -61,9 +61,8 @@ def run(encoder, tree, images, variant, n_places, n_frames, rng, gv="on"):
     bits = np.stack([o.bits for o in pool])
     src = rng.integers(0, len(pool), n_places)
     filler = bits[src] & (rng.random((n_places, bits.shape[1])) < 0.8).astype(np.uint8)
-    fabmap.add(filler, frame_ids=list(range(-n_places, 0)))
-    det._place_features.extend(pool[i].features for i in src)  # benchmark-only shortcut
-    det._place_first_frame.extend(range(-n_places, 0))
+    det.add_places(filler, features=[pool[i].features for i in src] if gv != "off" else None,
+                   frame_ids=list(range(-n_places, 0)))
     t_enc, t_inf, t_all = [], [], []
     for i in range(n_frames):
         t0 = time.perf_counter()

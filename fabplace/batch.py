@@ -66,12 +66,9 @@ def load_observation_matrix(path: str | os.PathLike) -> np.ndarray:
     if not name.endswith(".npy"):
         raise FormatError(f"{path}: unknown observation format; use .npy (rows = images, "
                           "columns = words), a fabplace .npz or openFABMAP's BOWImageDescs .yml")
-    try:
-        X = np.load(path, allow_pickle=False)
-    except ValueError as exc:  # pickled object arrays, truncated headers
-        raise FormatError(f"{path}: not a plain numeric .npy array ({exc})") from None
-    except (OSError, EOFError) as exc:
-        raise FormatError(f"{path}: unreadable .npy file ({exc})") from None
+    from .io import read_npy
+
+    X = read_npy(path)  # checks the header against the file size; never unpickles
     if X.dtype.kind not in "biuf":
         raise FormatError(f"{path}: dtype {X.dtype}; expected bool, integers or floats")
     if X.ndim != 2:

@@ -23,7 +23,8 @@ from ._kernels.mutual_info import (
     _sparse_cooccurrence_jit,
 )
 from .exceptions import FormatError, NotFittedError
-from .io import load_npz, save_npz
+from .threads import limit_threads
+from .io import HeaderParams, float_array, int_array, load_npz, save_npz
 
 logger = logging.getLogger(__name__)
 
@@ -435,6 +436,8 @@ class ChowLiuTree(BaseEstimator):
             raise ValueError(f"mst_backend must be one of {_MST_BACKENDS}, got "
                              f"{self.mst_backend!r}")
 
+    # BLAS threads (co-occurrence blocks) only on free CPUs: see fabplace.threads
+    @limit_threads()
     def fit(self, X, y=None) -> "ChowLiuTree":
         """Learn the tree from training observations.
 
@@ -664,26 +667,68 @@ class ChowLiuTree(BaseEstimator):
                 "info_threshold": float(self.info_threshold),
                 "mst_backend": str(self.mst_backend), "n_samples": int(self.n_samples_)}
 
+    def degenerate_words(self) -> np.ndarray:
+        """Words whose FAB-MAP Chow-Liu term is 0/0 whatever the detector model.
+
+        For a non-root word q the term p(z_q | e_q, z_parent) has the denominator
+        ``p(z_q=a) p(z_q=!a | e_q) p(z_q=!a | z_p=b) + p(z_q=!a) p(z_q=a | e_q) p(z_q=a | z_p=b)``
+        (ALGORITHMS.md section 10); with detector probabilities inside (0, 1) it is 0 exactly
+        when both products lose a factor to a marginal or conditional of exactly 0 or 1, e.g.
+        p = p(z=1 | parent) = 1. Smoothed trees (``smoothing_eps > 0``) never have such words.
+
+        Returns
+        -------
+        ndarray of int64, shape (n_degenerate,)
+            Sorted word indices; empty for a tree FAB-MAP can always use.
+        """
+        self._check_fitted()
+        marg = (1.0 - self.p_, self.p_)  # p(z_q = a)
+        c = (self.p_given_parent_absent_, self.p_given_parent_present_)  # p(z_q = 1 | z_p = b)
+        bad = np.zeros(self.n_words_, dtype=bool)
+        for a in (0, 1):
+            for b in (0, 1):
+                cond_a = c[b] if a == 1 else 1.0 - c[b]  # p(z_q = a | z_p = b)
+                cond_not_a = 1.0 - cond_a
+                bad |= ((marg[a] == 0) | (cond_not_a == 0)) & ((marg[1 - a] == 0) | (cond_a == 0))
+        bad &= self.parent_ >= 0
+        return np.flatnonzero(bad).astype(np.int64)
+
     @classmethod
     def _from_saved(cls, arrays, params, path, prefix=""):
+        """A tree from the arrays and header params of a saved file (FormatError naming it)."""
+        hp = params if isinstance(params, HeaderParams) else HeaderParams(params, path)
         try:
-            par = np.asarray(arrays[prefix + "parent"], dtype=np.int64)
-            tree = cls.from_arrays(par, arrays[prefix + "p"],
-                                   arrays[prefix + "p_given_parent_present"],
-                                   arrays[prefix + "p_given_parent_absent"])
-            V = tree.n_words_
-            order = np.asarray(arrays[prefix + "order"], dtype=np.int64)
-            edge_mi = np.asarray(arrays[prefix + "edge_mi"], dtype=np.float64)
-            if order.shape != (V,) or edge_mi.shape != (V,):
-                raise ValueError("order/edge_mi have the wrong shape")
-            tree.order_ = order
-            tree.edge_mi_ = edge_mi
-            tree.n_samples_ = int(params.get("n_samples", 0))
-            for key in ("smoothing_eps", "info_threshold", "mst_backend"):
-                if key in params:
-                    setattr(tree, key, params[key])
-        except (KeyError, ValueError, TypeError) as exc:
+            names = [prefix + n for n in ("parent", "p", "p_given_parent_present",
+                                          "p_given_parent_absent")]
+            par = int_array(arrays, names[0], path, low=-1)
+            V = par.size
+            probs = [float_array(arrays, n, path, shape=(V,), low=0.0, high=1.0)
+                     for n in names[1:]]
+            tree = cls.from_arrays(par, *probs)
+            order = int_array(arrays, prefix + "order", path)
+            if order.shape != (V,) or not np.array_equal(np.sort(order), np.arange(V)):
+                raise ValueError(f"{prefix}order is not a permutation of the {V} words")
+            pos = np.empty(V, dtype=np.int64)
+            pos[order] = np.arange(V)
+            child = np.flatnonzero(par >= 0)
+            if np.any(pos[par[child]] >= pos[child]):
+                raise ValueError(f"{prefix}order does not list every parent before its children")
+            edge_mi = float_array(arrays, prefix + "edge_mi", path, shape=(V,), allow_nan=True)
+        except FormatError:
+            raise
+        except (KeyError, ValueError, TypeError) as exc:  # from_arrays' checks
             raise FormatError(f"{path}: invalid Chow-Liu tree ({exc})") from exc
+        tree.order_ = order
+        tree.edge_mi_ = edge_mi
+        tree.n_samples_ = hp.integer("n_samples", low=0, default=0)
+        tree.smoothing_eps = hp.real("smoothing_eps", low=0.0, high=0.5,
+                                     default=tree.smoothing_eps)
+        tree.info_threshold = hp.real("info_threshold", low=0.0, default=tree.info_threshold)
+        tree.mst_backend = hp.choice("mst_backend", _MST_BACKENDS, default=tree.mst_backend)
+        try:
+            tree._validate_params()  # e.g. smoothing_eps = 0.5 exactly
+        except ValueError as exc:
+            raise FormatError(f"{path}: invalid Chow-Liu tree parameters ({exc})") from exc
         return tree
 
     def save(self, path: str | os.PathLike) -> Path:
@@ -698,4 +743,19 @@ class ChowLiuTree(BaseEstimator):
         arrays, header = load_npz(path, _KIND, max_version=FORMAT_VERSION,
                                   required=("parent", "p", "p_given_parent_present",
                                             "p_given_parent_absent", "order", "edge_mi"))
-        return cls._from_saved(arrays, header["params"], path)
+        tree = cls._from_saved(arrays, header["params"], path)
+        bad = tree.degenerate_words()
+        # An unsmoothed fit (smoothing_eps = 0) can legitimately give such words and must
+        # round-trip; anything else with them is damaged or hand-made, and would only fail
+        # later, inside FAB-MAP, with a message that no longer names this file.
+        if bad.size and not (tree.smoothing_eps == 0 and tree.n_samples_ > 0):
+            raise FormatError(_degenerate_message(path, tree, bad))
+        return tree
+
+
+def _degenerate_message(path, tree, bad) -> str:
+    q = int(bad[0])
+    return (f"{path}: degenerate Chow-Liu tree: {bad.size} word(s) (first: word {q}, p = "
+            f"{tree.p_[q]:g}, p|parent=1 = {tree.p_given_parent_present_[q]:g}, p|parent=0 = "
+            f"{tree.p_given_parent_absent_[q]:g}) have probabilities of exactly 0 or 1 that "
+            "make FAB-MAP's observation model 0/0; use a smoothed tree (smoothing_eps > 0)")

@@ -398,9 +398,10 @@ def _cmd_run_matrices(args, cfg) -> int:
 
 
 def cmd_run(args) -> int:
-    from .evaluation.protocol import build_descriptor, build_detector, build_fabmap, run_sequence
-    from .evaluation.run import compute_descriptors
+    from .evaluation.protocol import (build_descriptor, build_detector, build_fabmap, encode_frames,
+                                      load_run_checkpoint, run_fingerprint, run_frames, save_run_checkpoint)
     from .evaluation.report import write_csv
+    from .verification_store import VerificationStore
 
     cfg = _config(args)
     if _is_matrix_file(getattr(args, "observations", None)):
@@ -415,20 +416,52 @@ def cmd_run(args) -> int:
     images = _list_images([args.images])
     if not models.encoder.uses_words:
         cfg["loop_closure"]["geometric_verification"] = False
-    obs, feats = models.encoder.encode_many(images, progress=not args.quiet, desc="encoding")
+    from .evaluation.protocol import is_skipped
+    from .evaluation.run import image_max_side
+
+    # working resolution (image.max_side); saved with the models, so `query` uses it too
+    models.encoder.max_side = image_max_side(_image_config(args, cfg), models.encoder.max_side)
+    gv = cfg["loop_closure"]["geometric_verification"]
     descriptor = build_descriptor(cfg, "sequence")
-    descs = None if descriptor is None else compute_descriptors(descriptor, images, progress=not args.quiet)
     fabmap = build_fabmap(models.tree, cfg, models.training_observations)
-    detector = build_detector(fabmap, cfg)
-    results = run_sequence(detector, obs, feats if cfg["loop_closure"]["geometric_verification"] else None,
-                           descriptors=descs, progress=not args.quiet)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    # frames are encoded and processed one at a time (nothing per frame is kept but the
+    # detector's state); the places' features go to a file, so RAM stays flat on long runs
+    ckpt, store_path = out / "checkpoint.npz", out / "checkpoint.store"
+    every = int(getattr(args, "checkpoint_every", 0) or 0)
+    if every < 0:
+        raise SystemExit(f"fabplace run: --checkpoint-every must be >= 0 frames (0 = none), got {every}")
+    fingerprint = run_fingerprint(images, models, cfg)
+    if getattr(args, "resume", False):
+        if not ckpt.is_file():
+            raise SystemExit(f"fabplace run: --resume: no checkpoint in {out} ({ckpt.name}); run without --resume")
+        notes: dict = {}
+        detector, results = load_run_checkpoint(ckpt, fabmap, fingerprint, verification_store_path=store_path,
+                                                extra=notes)
+        logger.info("resuming at frame %d of %d from %s", len(results), len(images), ckpt)
+    else:
+        if ckpt.exists():
+            raise SystemExit(f"fabplace run: {ckpt} holds an unfinished run; continue it with --resume, "
+                             "or delete it to start again")
+        detector = build_detector(fabmap, cfg, verification_store=VerificationStore(store_path) if gv else None)
+        results = []
+    skipped: dict[int, str] = {}  # frame -> why it was skipped (--on-bad-image skip)
+    if getattr(args, "resume", False):  # the reasons of frames skipped before the checkpoint
+        skipped.update({int(k): str(v) for k, v in notes.get("skipped", {}).items()})
+    downscaled: list[int] = []  # frames shrunk to the working resolution (this session)
+    frames = encode_frames(models.encoder, images, descriptor=descriptor, features=gv, start=len(results),
+                           on_bad_image=args.on_bad_image, skipped=skipped, downscaled=downscaled)
+    results = run_frames(detector, frames, start=len(results), total=len(images), results=results,
+                         checkpoint_every=every, progress=not args.quiet,
+                         on_checkpoint=lambda det, res: save_run_checkpoint(
+                             ckpt, det, res, fingerprint, extra={"skipped": {str(k): v for k, v in skipped.items()}}))
     write_csv(out / "detections.csv", [
         {"frame": r.frame, "image": images[r.frame].name, "best_frame": r.best_frame,
          "best_image": images[r.best_frame].name if r.best_frame >= 0 else "",
          "probability": r.probability, "new_place_probability": r.new_place_probability,
-         "log_odds": r.log_odds, "accepted": r.accepted} for r in results])
+         "log_odds": r.log_odds, "accepted": r.accepted,
+         "status": "skipped" if is_skipped(r) else "ok", "reason": skipped.get(r.frame, "")} for r in results])
     # frames still inside the window join the map before it is saved
     detector.flush(keep=0)
     fabmap.save(out / "map.npz")
@@ -436,8 +469,17 @@ def cmd_run(args) -> int:
     from .training import save_models
 
     save_models(models, out / "models", params={"source": models.source})
+    if detector.verification_store is not None:
+        detector.verification_store.close()
+    for done in (ckpt, store_path):  # the outputs are complete: nothing left to resume
+        done.unlink(missing_ok=True)
     n_acc = sum(r.accepted for r in results)
-    print(f"{len(results)} frames, {n_acc} loop closures accepted (p >= {cfg['loop_closure']['threshold']})")
+    n_skip = sum(is_skipped(r) for r in results)
+    print(f"{len(results)} frames, {n_acc} loop closures accepted (p >= {cfg['loop_closure']['threshold']})"
+          + (f"; {n_skip} unreadable frames skipped (status 'skipped' in detections.csv)" if n_skip else ""))
+    if downscaled:
+        print(f"{len(downscaled)} frames larger than {models.encoder.max_side} px were shrunk to that longer "
+              "side (--max-side / image.max_side; saved with the models)")
     print(f"wrote {out / 'detections.csv'}, {out / 'map.npz'} and {out / 'models'}/")
     return 0
 
@@ -448,9 +490,13 @@ def cmd_query(args) -> int:
     beside = Path(args.map).parent / "models"
     if not args.models and (beside / "default.encoder.npz").exists():
         args.models = str(beside)  # the models `fabplace run` saved with the map
+    from .images import read_image
+
     models = _models(args)
+    # the image before the map (a bad image needs no map loaded), at the encoder's resolution
+    image = read_image(args.image, max_side=models.encoder.max_side)
     fabmap = load_map(args.map)
-    obs = models.encoder.encode(args.image)
+    obs = models.encoder.encode(image)
     match = fabmap.localize(obs.bits)
     order = np.argsort(-match.posterior[1:])[: args.top]
     result = {
@@ -482,8 +528,8 @@ def cmd_evaluate(args) -> int:
             raise SystemExit("fabplace evaluate: --adapt with --new-place sampled would sample the new place "
                              "from the map itself; use the mean-field new place")
         models = adapt_models(models, dataset.map_images, progress=not args.quiet, what="reference run")
-    evaluate_dataset(dataset, models, cfg, args.out, progress=not args.quiet, plots=not args.no_plots,
-                     baseline=args.baseline)
+    evaluate_dataset(dataset, models, _image_config(args, cfg), args.out, progress=not args.quiet,
+                     plots=not args.no_plots, baseline=args.baseline, on_bad_image=args.on_bad_image)
     print((Path(args.out) / "metrics.md").read_text())
     print(f"models: {models.source}")
     print(f"outputs in {args.out}: metrics.json, metrics.md, metrics.csv, detections.csv"
@@ -682,6 +728,27 @@ def _add_config(p):
                         "revisits)")
 
 
+def _add_image_options(p, *, on_bad_image: str):
+    """--on-bad-image and --max-side (run and evaluate)."""
+    why = ("an online run keeps going past a bad frame" if on_bad_image == "skip" else
+           "the ground truth indexes every frame, so skipping changes what is measured")
+    p.add_argument("--on-bad-image", choices=["error", "skip"], default=on_bad_image,
+                   help="an unreadable or unusable image: error = stop, naming the file (exit 2); skip = "
+                        "warn, naming it, keep its frame number, leave it out of the map and mark it "
+                        f"'skipped' in detections.csv (default: {on_bad_image}: {why})")
+    p.add_argument("--max-side", type=_NONNEG_INT, metavar="PIXELS",
+                   help="working resolution: shrink images whose longer side exceeds this (aspect kept, "
+                        "area interpolation; huge JPEGs are decoded reduced) before any processing. "
+                        "Default: the configuration's image.max_side (1600); 0 = never shrink")
+
+
+def _image_config(args, cfg: dict) -> dict:
+    """The configuration with ``--max-side`` applied (``image.max_side``)."""
+    if getattr(args, "max_side", None) is None:
+        return cfg
+    return {**cfg, "image": {**(cfg.get("image") or {}), "max_side": args.max_side}}
+
+
 def _add_compact_options(p, *, seed=True):
     p.add_argument("--descriptor", default="gist", choices=["gist", "hog", "fs", "gist_panoramic", "gist_paya",
                                                              "colour", "edge"],
@@ -743,6 +810,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "cluster representative, fine: nearest image inside) against flat nearest neighbour; "
                         "options below")
     p.add_argument("--top-k-clusters", type=_POS_INT, default=1, help="with --hierarchical: clusters searched (default 1)")
+    _add_image_options(p, on_bad_image="error")
     _add_compact_options(p, seed=False)
     _add_models(p)
     _add_config(p)
@@ -782,6 +850,13 @@ def build_parser() -> argparse.ArgumentParser:
                    "openFABMAP's ChowLiuTree .yml) for --observations")
     p.add_argument("--adapt", action="store_true",
                    help="with --map-observations: learn the Chow-Liu tree from the map rows (never the queries)")
+    p.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+                   help="images: save the run so far to OUT/checkpoint.npz every N frames (atomically), so "
+                        "that --resume can continue it after a crash or kill (default 0: no checkpoints)")
+    p.add_argument("--resume", action="store_true",
+                   help="images: continue the run from OUT/checkpoint.npz; refused if the images, models or "
+                        "settings differ. The result is the same as an uninterrupted run")
+    _add_image_options(p, on_bad_image="skip")
     _add_models(p)
     _add_config(p)
     _add_common(p)
@@ -871,7 +946,12 @@ def main(argv=None) -> int:
         # output paths are checked (and folders created) before any work: a bad --out must not
         # be found only after an hour of encoding
         _check_outputs(args)
-        return int(args.func(args) or 0)
+        from .threads import limit_threads
+
+        # thread pools sized to the CPUs free now (FABPLACE_NUM_THREADS; user-set OMP_NUM_THREADS
+        # etc. are left alone); each hot stage re-decides when it starts
+        with limit_threads():
+            return int(args.func(args) or 0)
     except (FabplaceError, ValueError, OSError) as exc:
         # bad input (files, parameters) and failing disks are reported in one line; -vv shows
         # the traceback

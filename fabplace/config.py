@@ -149,6 +149,12 @@ SCHEMA: dict[str, Any] = {
                                          low=0, nullable=True),
         "recall_at": Option("int_list", [1, 5, 10], "K of the Recall@K figures", low=1),
     },
+    "image": {
+        # 1600: an 8000x6000 JPEG then needs ~0.6 GB instead of 11 GB; every shared dataset's
+        # images are far smaller, so their results do not change (fabplace.images)
+        "max_side": Option("int", 1600, "working resolution: images whose longer side exceeds this are "
+                           "shrunk to it before extraction (0 = no limit)", low=0),
+    },
     "random_state": Option("int", 0, "seed of every random step", low=0),
 }
 

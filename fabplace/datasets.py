@@ -174,9 +174,15 @@ def _read_meta(root: Path) -> dict:
             "(see shared/data/README.md)"
         )
     try:
-        meta = json.loads(meta_path.read_text(encoding="utf-8"))
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise DatasetError(f"{meta_path}: dataset.json is not valid JSON ({exc})") from exc
+        # utf-8-sig: a BOM written by a Windows editor should not make the file unreadable
+        meta = json.loads(meta_path.read_text(encoding="utf-8-sig"))
+    except OSError as exc:
+        raise DatasetError(f"{meta_path}: cannot read dataset.json ({exc})") from exc
+    except (ValueError, RecursionError) as exc:
+        # ValueError: bad JSON or UTF-8, and integers beyond Python's 4300-digit limit;
+        # RecursionError: absurdly deep nesting
+        raise DatasetError(f"{meta_path}: dataset.json is not valid JSON "
+                           f"({' '.join(str(exc).split())[:200]})") from exc
     if not isinstance(meta, dict):
         raise DatasetError(f"{meta_path}: dataset.json must hold a JSON object, got {type(meta).__name__}")
 
@@ -219,6 +225,8 @@ def _read_csv(path: Path, header: Sequence[str]) -> list[tuple[int, list[str]]]:
             lines = list(csv.reader(fh))
     except (UnicodeDecodeError, csv.Error) as exc:
         raise DatasetError(f"{path}: cannot parse CSV ({exc})") from exc
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read CSV ({exc})") from exc
     if not lines:
         raise DatasetError(f"{path}: file is empty; the header {','.join(header)!r} is required")
     got = tuple(cell.strip() for cell in lines[0])
@@ -254,7 +262,10 @@ def _folder_images(root: Path, folder: str, allow_missing: bool) -> list[Path]:
             logger.warning("%s: image folder is missing; frames are taken from the CSV names", path)
             return []
         raise DatasetError(f"{path}: image folder {folder}/ is missing")
-    images = list_images(path)
+    try:
+        images = list_images(path)
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot list image folder {folder}/ ({exc})") from exc
     if not images and not allow_missing:
         raise DatasetError(
             f"{path}: image folder {folder}/ holds no image "

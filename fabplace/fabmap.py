@@ -19,7 +19,7 @@ from sklearn.utils import check_random_state
 from ._kernels.likelihood import _log_likelihood_parallel, _log_likelihood_serial
 from .chow_liu import ChowLiuTree, _check_binary
 from .exceptions import FormatError, NotFittedError
-from .io import load_npz, peek_header, save_npz
+from .io import HeaderParams, float_array, int_array, load_npz, peek_params, save_npz
 from .posterior import PlaceMatch, log_posterior, posterior
 
 logger = logging.getLogger(__name__)
@@ -509,50 +509,116 @@ class FabMap:
         A file saved by a LUT / FBO map is refused (its answers would silently change):
         load it with :func:`fabplace.maps.load_map` or ``FabMapLUT.load`` / ``FabMapFBO.load``.
         """
-        variant = peek_header(path).get("params", {}).get("variant") if cls is FabMap else None
+        variant = peek_params(path).get("variant") if cls is FabMap else None
         if variant is not None:
-            raise FormatError(f"{path} holds a {variant!r} map, not an exact one: load it with "
-                              "fabplace.maps.load_map(path) (or FabMapLUT.load / FabMapFBO.load)")
+            raise FormatError(f"{path} holds a {str(variant)[:40]!r} map, not an exact one: load "
+                              "it with fabplace.maps.load_map(path) (or FabMapLUT.load / "
+                              "FabMapFBO.load)")
         arrays, header = load_npz(
             path, _KIND, max_version=FORMAT_VERSION,
             required=("tree_parent", "tree_p", "tree_p_given_parent_present",
                       "tree_p_given_parent_absent", "tree_order", "tree_edge_mi",
                       "location_models", "frames_indptr", "frames_indices",
                       "p_obs_given_exists", "p_obs_given_absent"))
-        params = header["params"]
-        tree = ChowLiuTree._from_saved(arrays, params.get("tree", {}), path, prefix="tree_")
+        hp = HeaderParams(header["params"], path)
+        tree = ChowLiuTree._from_saved(arrays, hp.section("tree", default={}), path,
+                                       prefix="tree_")
+        V = tree.n_words_
+        settings = saved_map_settings(hp, arrays, path, V)
+        models = float_array(arrays, "location_models", path, low=0.0, high=1.0)
+        if models.ndim != 2 or models.shape[1] != V:
+            raise FormatError(f"{path}: location_models has shape {models.shape}, expected "
+                              f"(n_places, {V})")
+        n = models.shape[0]
+        if hp.integer("n_places", low=0, default=n) != n:
+            raise FormatError(f"{path}: header says {hp.raw('n_places')} places, the file "
+                              f"holds {n}")
+        frames = saved_frames(arrays, path, n)
+        n_frames = hp.integer("n_frames", low=0, default=sum(len(f) for f in frames))
+        sm = idx = None
+        if "sample_models" in arrays:
+            sm = float_array(arrays, "sample_models", path, low=0.0, high=1.0)
+            if sm.ndim != 2 or sm.shape[0] < 1 or sm.shape[1] != V:
+                raise FormatError(f"{path}: sample_models has shape {sm.shape}, expected "
+                                  f"(n_s >= 1, {V})")
+            idx = (saved_sample_indices(arrays, path, sm.shape[0])
+                   if "training_indices" in arrays else np.arange(sm.shape[0], dtype=np.int64))
         try:
-            def det(name):
-                a = arrays[name]
-                return float(a) if a.ndim == 0 else a
-
-            fm = cls(tree, p_obs_given_exists=det("p_obs_given_exists"),
-                     p_obs_given_absent=det("p_obs_given_absent"), model=params["model"],
-                     new_place=params["new_place"], n_samples=params["n_samples"],
-                     smoothing=params["smoothing"], random_state=params.get("random_state"))
-            models = np.ascontiguousarray(arrays["location_models"], dtype=np.float64)
-            V = tree.n_words_
-            if models.ndim != 2 or models.shape[1] != V:
-                raise ValueError(f"location_models has shape {models.shape}, expected (n, {V})")
-            if not np.all(np.isfinite(models)) or np.any((models < 0) | (models > 1)):
-                raise ValueError("location_models must be probabilities in [0, 1]")
-            indptr = np.asarray(arrays["frames_indptr"], dtype=np.int64)
-            indices = np.asarray(arrays["frames_indices"], dtype=np.int64)
-            n = models.shape[0]
-            if indptr.shape != (n + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0) \
-                    or indptr[-1] != indices.size:
-                raise ValueError("frames_indptr/frames_indices are not a valid CSR layout")
-            fm._buf = models.copy()
-            fm._n = n
-            fm._frames = [indices[indptr[i]:indptr[i + 1]].tolist() for i in range(n)]
-            fm._n_frames = int(params.get("n_frames", indices.size))
-            if "sample_models" in arrays:
-                sm = np.ascontiguousarray(arrays["sample_models"], dtype=np.float64)
-                if sm.ndim != 2 or sm.shape[1] != V:
-                    raise ValueError(f"sample_models has shape {sm.shape}, expected (n_s, {V})")
-                fm._sample_models = sm
-                fm._training_indices = np.asarray(arrays.get("training_indices",
-                                                             np.arange(sm.shape[0])), dtype=np.int64)
-        except (KeyError, ValueError, TypeError) as exc:
+            fm = cls(tree, **settings)
+        except (ValueError, TypeError) as exc:  # e.g. a tree FAB-MAP cannot use (0/0 terms)
             raise FormatError(f"{path}: invalid place map ({exc})") from exc
+        fm._buf = models
+        fm._n = n
+        fm._frames = frames
+        fm._n_frames = n_frames
+        if sm is not None:
+            fm._sample_models = sm
+            fm._training_indices = idx
         return fm
+
+
+def saved_map_settings(hp, arrays, path, V) -> dict:
+    """Constructor keywords of a saved map, validated (shared by FabMap and FabMap2 loading).
+
+    Parameters
+    ----------
+    hp : fabplace.io.HeaderParams
+        The file's header params.
+    arrays : dict of str to ndarray
+        The file's arrays (``p_obs_given_exists`` / ``p_obs_given_absent``: () or (V,)).
+    path : path-like
+        The file, for messages.
+    V : int
+        Words of the map's tree.
+
+    Returns
+    -------
+    dict
+        ``p_obs_given_exists``, ``p_obs_given_absent``, ``model``, ``new_place``,
+        ``n_samples``, ``smoothing``, ``random_state``.
+
+    Raises
+    ------
+    FormatError
+        A missing or ill-typed parameter, or detector arrays of the wrong shape or range.
+    """
+    def det(name):
+        a = float_array(arrays, name, path, low=0.0, high=1.0)
+        if a.shape not in ((), (V,)):
+            raise FormatError(f"{path}: array {name!r} has shape {a.shape}, expected () or ({V},)")
+        return float(a) if a.ndim == 0 else a
+
+    if hp.integer("n_words", low=0, default=V) != V:
+        raise FormatError(f"{path}: header says {hp.raw('n_words')} words, the tree has {V}")
+    return dict(
+        p_obs_given_exists=det("p_obs_given_exists"),
+        p_obs_given_absent=det("p_obs_given_absent"),
+        model=hp.choice("model", _MODELS),
+        new_place=hp.choice("new_place", _NEW_PLACE),
+        n_samples=hp.integer("n_samples", low=1),
+        smoothing=hp.real("smoothing", low=0.0, high=1.0),
+        # what numpy's RandomState accepts as a seed
+        random_state=hp.integer("random_state", low=0, high=2**32 - 1, default=None,
+                                none_ok=True),
+    )
+
+
+def saved_frames(arrays, path, n) -> list[list[int]]:
+    """Frame ids of each of the ``n`` places from a saved map's ``frames_indptr`` (n + 1,)
+    and ``frames_indices`` arrays; FormatError naming ``path`` if they are not valid CSR."""
+    indptr = int_array(arrays, "frames_indptr", path, low=0)
+    indices = int_array(arrays, "frames_indices", path)
+    if indptr.shape != (n + 1,) or indptr[0] != 0 or np.any(np.diff(indptr) < 0) \
+            or indptr[-1] != indices.size:
+        raise FormatError(f"{path}: frames_indptr/frames_indices are not a valid CSR layout "
+                          f"for {n} places")
+    return [indices[indptr[i]:indptr[i + 1]].tolist() for i in range(n)]
+
+
+def saved_sample_indices(arrays, path, n_s) -> np.ndarray:
+    """A saved map's ``training_indices``: int64 (n_s,), sorted, distinct, >= 0 (checked)."""
+    idx = int_array(arrays, "training_indices", path, low=0)
+    if idx.shape != (n_s,) or np.any(np.diff(idx) <= 0):
+        raise FormatError(f"{path}: training_indices must be {n_s} sorted distinct non-negative "
+                          "integers, one per training sample")
+    return idx

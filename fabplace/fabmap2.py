@@ -30,12 +30,15 @@ from ._kernels.inverted import (
 )
 from .chow_liu import ChowLiuTree, _check_binary
 from .exceptions import FormatError, NotFittedError
-from .io import load_npz, save_npz
+from .io import HeaderParams, float_array, load_npz, save_npz
 from .fabmap import (
     _check_map_params,
     _detector_array,
     _term_tables,
     _updated_models,
+    saved_frames,
+    saved_map_settings,
+    saved_sample_indices,
 )
 from .posterior import PlaceMatch, log_posterior, posterior
 
@@ -826,61 +829,60 @@ class FabMap2:
                       "places_indptr", "places_indices", "frames_indptr", "frames_indices",
                       "defaults", "log_sum_defaults", "p_obs_given_exists",
                       "p_obs_given_absent"))
-        params = header["params"]
-        tree = ChowLiuTree._from_saved(arrays, params.get("tree", {}), path, prefix="tree_")
+        hp = HeaderParams(header["params"], path)
+        tree = ChowLiuTree._from_saved(arrays, hp.section("tree", default={}), path,
+                                       prefix="tree_")
+        V = tree.n_words_
+        settings = saved_map_settings(hp, arrays, path, V)
         try:
-            def det(name):
-                a = arrays[name]
-                return float(a) if a.ndim == 0 else a
-
-            fm = cls(tree, p_obs_given_exists=det("p_obs_given_exists"),
-                     p_obs_given_absent=det("p_obs_given_absent"), model=params["model"],
-                     new_place=params["new_place"], n_samples=params["n_samples"],
-                     smoothing=params["smoothing"], random_state=params.get("random_state"))
-            V = fm._n_words
-            if "n_words" in params and params["n_words"] != V:
-                raise ValueError(f"header says {params['n_words']} words, the tree has {V}")
             Lz = _csr_dense("places", arrays, V)
-            n = Lz.shape[0]
-            if "n_places" in params and params["n_places"] != n:
-                raise ValueError(f"header says {params['n_places']} places, the file holds {n}")
-            f_indptr, f_indices = _csr_parts("frames", arrays)
-            if f_indptr.size != n + 1:
-                raise ValueError(f"frames_indptr has {f_indptr.size} entries, expected "
-                                 f"n_places + 1 = {n + 1}")
-            defaults = np.asarray(arrays["defaults"], dtype=np.float64)
-            if defaults.shape != (n,) or not np.all(np.isfinite(defaults)):
-                raise ValueError(f"defaults must be {n} finite floats, got shape {defaults.shape}")
-            s_all = np.asarray(arrays["log_sum_defaults"], dtype=np.float64)
-            if s_all.shape != () or s_all == np.inf:
-                raise ValueError("log_sum_defaults must be one float (nan = not known)")
-            fm.add(Lz)  # rebuilds the postings and recomputes the defaults
-            ix = fm._index
-            # the saved defaults are the same sums, possibly accumulated in another order
-            # (update_place); keep the saved bits so scores match exactly
-            if not np.allclose(ix.defaults[:n], defaults, rtol=1e-9, atol=1e-9):
-                raise ValueError("defaults do not match the place models")
-            ix.defaults[:n] = defaults
-            ix._maybe_rebuild(force=True)
-            ix.s_all = None if np.isnan(s_all) else float(s_all)
-            fm._frames = [f_indices[f_indptr[i]: f_indptr[i + 1]].tolist() for i in range(n)]
-            fm._n_frames = int(params.get("n_frames", f_indices.size))
-            if "training_rows_indptr" in arrays:
-                Xs = _csr_dense("training_rows", arrays, V)
-                if Xs.shape[0] == 0:
-                    raise ValueError("the training sample set is empty")
-                idx = np.asarray(arrays.get("training_indices", np.arange(Xs.shape[0])),
-                                 dtype=np.int64)
-                if idx.shape != (Xs.shape[0],) or np.any(idx < 0) or np.any(np.diff(idx) <= 0):
-                    raise ValueError("training_indices must be sorted distinct non-negative ints, "
-                                     "one per training row")
-                tix = fm._new_index()
-                tix.add(Xs)
-                tix._maybe_rebuild(force=True)
-                fm._train_index = tix
-                fm._training_indices = idx
-        except (KeyError, ValueError, TypeError) as exc:
+            Xs = _csr_dense("training_rows", arrays, V) if "training_rows_indptr" in arrays \
+                else None
+        except (KeyError, ValueError) as exc:
             raise FormatError(f"{path}: invalid FAB-MAP 2.0 map ({exc})") from exc
+        n = Lz.shape[0]
+        if hp.integer("n_places", low=0, default=n) != n:
+            raise FormatError(f"{path}: header says {hp.raw('n_places')} places, the file "
+                              f"holds {n}")
+        frames = saved_frames(arrays, path, n)
+        n_frames = hp.integer("n_frames", low=0, default=sum(len(f) for f in frames))
+        defaults = float_array(arrays, "defaults", path, shape=(n,))
+        s_all = np.asarray(arrays["log_sum_defaults"])
+        # nan = not known (recomputed on demand); otherwise the running logsumexp of the
+        # defaults (-inf for an empty map), equal to the exact one up to rounding
+        exact = float(logsumexp(defaults)) if n else -np.inf
+        if s_all.shape != () or s_all.dtype.kind != "f" or not (
+                np.isnan(s_all) or s_all == exact
+                or abs(float(s_all) - exact) <= 1e-6 * max(1.0, abs(exact))):
+            raise FormatError(f"{path}: log_sum_defaults must be one float, nan or the "
+                              f"logsumexp of the defaults ({exact:.6g}), got {s_all.ravel()[:3]}")
+        if Xs is not None:
+            if Xs.shape[0] == 0:
+                raise FormatError(f"{path}: the training sample set is empty")
+            idx = (saved_sample_indices(arrays, path, Xs.shape[0])
+                   if "training_indices" in arrays else np.arange(Xs.shape[0], dtype=np.int64))
+        try:
+            fm = cls(tree, **settings)
+            fm.add(Lz)  # rebuilds the postings and recomputes the defaults
+        except (ValueError, TypeError) as exc:  # e.g. a tree FAB-MAP cannot use (0/0 terms)
+            raise FormatError(f"{path}: invalid FAB-MAP 2.0 map ({exc})") from exc
+        ix = fm._index
+        # the saved defaults are the same sums, possibly accumulated in another order
+        # (update_place); keep the saved bits so scores match exactly
+        if not np.allclose(ix.defaults[:n], defaults, rtol=1e-9, atol=1e-9):
+            raise FormatError(f"{path}: invalid FAB-MAP 2.0 map (defaults do not match the "
+                              "place models)")
+        ix.defaults[:n] = defaults
+        ix._maybe_rebuild(force=True)
+        ix.s_all = None if np.isnan(s_all) else float(s_all)
+        fm._frames = frames
+        fm._n_frames = n_frames
+        if Xs is not None:
+            tix = fm._new_index()
+            tix.add(Xs)
+            tix._maybe_rebuild(force=True)
+            fm._train_index = tix
+            fm._training_indices = idx
         return fm
 
 

@@ -40,7 +40,7 @@ from ._kernels.fast import (
 )
 from .exceptions import FormatError
 from .fabmap import _PARALLEL_MIN_PLACES, FabMap
-from .io import peek_header
+from .io import peek_params
 
 logger = logging.getLogger(__name__)
 
@@ -251,8 +251,9 @@ class _ApproxFabMap(FabMap):
         params = _header_params(path)  # cheap: reads only the header member
         variant = params.get("variant")
         if variant is not None and variant != cls.variant:
-            raise FormatError(f"{path}: holds a {variant!r} map, not a {cls.variant!r} one; "
-                              "use fabplace.fabmap_fast.load(path) to get the right class")
+            raise FormatError(f"{path}: holds a {str(variant)[:40]!r} map, not a "
+                              f"{cls.variant!r} one; use fabplace.fabmap_fast.load(path) to get "
+                              "the right class")
         fm = super().load(path)
         if variant is None:
             logger.info("%s holds an exact FabMap; loading it as %s with default parameters",
@@ -270,8 +271,7 @@ class _ApproxFabMap(FabMap):
 
 def _header_params(path) -> dict:
     """Header params of a fabplace .npz ({} if unreadable: the loader reports it)."""
-    params = peek_header(path).get("params", {})
-    return params if isinstance(params, dict) else {}
+    return peek_params(path)
 
 
 # ------------------------------------------------------------------------- LUT
@@ -487,7 +487,7 @@ def load(path: str | os.PathLike) -> FabMap:
     variant = _header_params(path).get("variant")
     if variant is None:
         return FabMap.load(path)
-    if variant not in _VARIANTS:
-        raise FormatError(f"{path}: unknown FAB-MAP variant {variant!r}; known: "
+    if not isinstance(variant, str) or variant not in _VARIANTS:
+        raise FormatError(f"{path}: unknown FAB-MAP variant {str(variant)[:40]!r}; known: "
                           f"{sorted(_VARIANTS)}")
     return _VARIANTS[variant].load(path)

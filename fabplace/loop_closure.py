@@ -25,22 +25,65 @@ Two further sources of evidence can be added to FAB-MAP's likelihoods before the
   frames already seen), as a log-likelihood against a new place built the same way. The
   most recent ``max(window, L)`` frames are then kept out of the map, so that a sequence
   never matches itself.
+
+Long runs: the places' local features (for geometric verification) live in a compact
+:class:`~fabplace.verification_store.VerificationStore` (lossless uint8 SIFT descriptors, in
+RAM or in an append-only file), not as ``Features`` objects. The whole detector state can be
+exported and imported (:meth:`LoopClosureDetector.save_state` /
+:meth:`LoopClosureDetector.load_state`): a run resumed from a saved state gives the same
+answers, bit for bit, as one that never stopped.
 """
 from __future__ import annotations
 
 import logging
+import numbers
+import os
 import time
+from array import array
 from collections import deque
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 from scipy.special import logsumexp
 
+from .exceptions import FormatError
 from .fabmap import FabMap
+from .features import Features
 from .geometry import GeometricCheck, verify_pair
+from .io import load_npz, save_npz
 from .posterior import log_posterior, posterior
+from .verification_store import VerificationStore
 
 logger = logging.getLogger(__name__)
+
+
+STATE_KIND = "loop_closure_state"
+STATE_VERSION = 1
+
+# constructor parameters saved with the state (the sequence velocities go in an array)
+_STATE_PARAMS = (
+    "window", "threshold", "geometric_verification", "min_inliers", "ratio", "verify_top_k",
+    "lazy_verification", "consistency", "consistency_tolerance", "motion_model", "p_new_place",
+    "motion_bias", "random_state", "descriptor_weight", "similarity", "sequence_length",
+    "sequence_temperature", "sequence_contrast_window",
+)
+
+
+def _top_k_stable(values: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` largest values, largest first, ties by lower index.
+
+    The same answer as ``np.argsort(-values, kind="stable")[:k]`` in O(n + k log k) instead
+    of O(n log n): the map grows by one place per frame, so a full sort per frame dominates
+    long runs.
+    """
+    n = values.size
+    if n <= k:
+        return np.argsort(-values, kind="stable")
+    kth = np.partition(values, n - k)[n - k]  # the k-th largest value
+    cand = np.flatnonzero(values >= kth)  # ascending indices: ties stay in index order
+    return cand[np.argsort(-values[cand], kind="stable")][:k]
 
 
 @dataclass(frozen=True)
@@ -144,6 +187,18 @@ class LoopClosureDetector:
         Divides the sequence log-likelihood (:class:`fabplace.sequence.SequenceMatcher`).
     sequence_contrast_window : int, optional
         Local contrast normalisation window (None = over all places).
+    verification_store : VerificationStore, optional
+        Where the places' local features are kept for geometric verification; it must be
+        empty. Default: a new in-RAM store when ``geometric_verification`` is on (none when
+        it is off: features are then not kept at all). Pass a file-backed store
+        (``VerificationStore(path)``) to keep RAM flat over long runs.
+
+    Notes
+    -----
+    Memory per place: the map's own model, the place's observation (its set bits, 2 bytes
+    each, kept so that :meth:`get_state` can rebuild the map), and, with verification, the
+    store's record (16 bytes per keypoint + 1 byte per SIFT descriptor component in RAM; 13
+    bytes in RAM with a file-backed store).
     """
 
     def __init__(
@@ -169,6 +224,7 @@ class LoopClosureDetector:
         sequence_velocities=None,
         sequence_temperature: float = 1.0,
         sequence_contrast_window: int | None = None,
+        verification_store: VerificationStore | None = None,
     ):
         from .fusion import DescriptorMap
         from .sequence import SequenceMatcher
@@ -199,6 +255,9 @@ class LoopClosureDetector:
         self.p_new_place = float(p_new_place)
         self.motion_bias = float(motion_bias)
         self.random_state = random_state
+        self.similarity = similarity
+        self.sequence_temperature = float(sequence_temperature)
+        self.sequence_contrast_window = sequence_contrast_window
         if not (np.isfinite(float(descriptor_weight)) and float(descriptor_weight) >= 0):
             raise ValueError(f"descriptor_weight must be >= 0, got {descriptor_weight}")
         self.descriptor_weight = float(descriptor_weight)
@@ -211,12 +270,28 @@ class LoopClosureDetector:
                             temperature=sequence_temperature, contrast_window=sequence_contrast_window)
             if self.sequence_length > 0 else None
         )
+        if verification_store is not None:
+            if not isinstance(verification_store, VerificationStore):
+                raise TypeError(f"verification_store must be a VerificationStore, got "
+                                f"{type(verification_store).__name__}")
+            if verification_store.n_places:
+                raise ValueError(f"verification_store must be empty (it holds "
+                                 f"{verification_store.n_places} places)")
+        elif self.geometric_verification:
+            verification_store = VerificationStore()
+        self.verification_store = verification_store
         # (frame_id, observation, features, descriptor) not yet in the map
         self._pending: deque = deque()
-        self._place_features: list = []  # features of each place's first frame (GV)
         self._place_first_frame: list[int] = []
+        # the set bits of each place's observation (CSR), so get_state can rebuild the map
+        self._bits_dtype = np.uint16 if fabmap.n_words <= np.iinfo(np.uint16).max + 1 else np.int32
+        self._place_bits = array("H" if self._bits_dtype is np.uint16 else "i")
+        self._place_bits_indptr = array("q", [0])
+        self._seed_batches: list[int] = []  # sizes of the add_places batches (replayed as such)
         self._recent: deque = deque(maxlen=max(self.consistency - 1, 1))
         self._prev_log_post: np.ndarray | None = None
+        # the rows pushed into the sequence matcher (its state is a function of the last L)
+        self._sequence_inputs: deque = deque(maxlen=max(self.sequence_length, 1))
         self._n_frames = 0
 
     # ----------------------------------------------------------------------------------
@@ -244,11 +319,68 @@ class LoopClosureDetector:
             raise ValueError(f"keep must be >= 0, got {keep}")
         while len(self._pending) > keep:
             frame_id, obs, feats, desc = self._pending.popleft()
-            self.fabmap.add(obs[None, :], frame_ids=[frame_id])
-            if self._descriptors is not None:
-                self._descriptors.add(desc)
-            self._place_features.append(feats)
-            self._place_first_frame.append(frame_id)
+            self._add_place(frame_id, obs, feats, desc)
+
+    def add_places(self, observations, *, features=None, descriptors=None, frame_ids=None) -> None:
+        """Seed the map with known places (e.g. a prior traverse) before the first frame.
+
+        The places go into the map in one batch, each with its features (for geometric
+        verification) and descriptor (for fusion), as if they had been processed and had
+        left the window.
+
+        Parameters
+        ----------
+        observations : ndarray of uint8, shape (n, n_bits)
+        features : sequence of Features, length n, optional
+            Required when ``geometric_verification`` is on.
+        descriptors : ndarray of float, shape (n, D), optional
+            Required when ``descriptor_weight > 0``.
+        frame_ids : sequence of int, length n, optional
+            Frame id of each place (default: ``-n .. -1``, before the run's frames).
+
+        Raises
+        ------
+        ValueError
+            Frames were processed already, or a required part is missing or of the wrong length.
+        """
+        if self._n_frames or self._pending:
+            raise ValueError("add_places seeds the map before the first frame; frames were processed already")
+        Z = np.asarray(observations)
+        if Z.ndim != 2:
+            raise ValueError(f"observations must have shape (n, n_bits), got {Z.shape}")
+        n = Z.shape[0]
+        ids = list(range(-n, 0)) if frame_ids is None else [int(f) for f in frame_ids]
+        if len(ids) != n:
+            raise ValueError(f"frame_ids has {len(ids)} entries for {n} observations")
+        store = self.verification_store if self.geometric_verification else None
+        if store is not None and (features is None or len(features) != n):
+            raise ValueError("geometric_verification=True needs one Features per seeded place")
+        if self._descriptors is not None:
+            if descriptors is None or np.asarray(descriptors).shape[0] != n:
+                raise ValueError("descriptor_weight > 0 needs one descriptor per seeded place")
+        if n == 0:
+            return
+        self.fabmap.add(Z, frame_ids=ids)
+        self._seed_batches.append(n)
+        if self._descriptors is not None:
+            self._descriptors.add(np.asarray(descriptors, dtype=np.float64))
+        for i in range(n):
+            if store is not None:
+                store.add(features[i])
+            self._place_bits.frombytes(np.flatnonzero(Z[i]).astype(self._bits_dtype).tobytes())
+            self._place_bits_indptr.append(len(self._place_bits))
+        self._place_first_frame.extend(ids)
+
+    def _add_place(self, frame_id: int, obs: np.ndarray, feats, desc) -> None:
+        self.fabmap.add(obs[None, :], frame_ids=[frame_id])
+        if self._descriptors is not None:
+            self._descriptors.add(desc)
+        if self.verification_store is not None and self.geometric_verification:
+            self.verification_store.add(feats)
+        bits = np.flatnonzero(obs)
+        self._place_bits.frombytes(bits.astype(self._bits_dtype).tobytes())
+        self._place_bits_indptr.append(len(self._place_bits))
+        self._place_first_frame.append(int(frame_id))
 
     def _motion_log_prior(self, n_places: int) -> np.ndarray:
         """Prior over [new, places]: the previous posterior moved one step (Markov transition).
@@ -329,6 +461,7 @@ class LoopClosureDetector:
 
             loglik = fuse_descriptor_similarity(loglik, self._descriptors.similarity(desc), self.descriptor_weight)
         if self._sequence is not None:
+            self._sequence_inputs.append(loglik)
             loglik = self._sequence.push(loglik)
         if self.motion_model and n_places > 0:
             log_prior = self._motion_log_prior(n_places)
@@ -348,14 +481,14 @@ class LoopClosureDetector:
         verified = True
         if best >= 0 and self.geometric_verification:
             # try the most probable places in turn; the first that passes is the candidate
-            order = np.argsort(-log_post[1:], kind="stable")[: self.verify_top_k]
+            order = _top_k_stable(log_post[1:], self.verify_top_k)
             if self.lazy_verification:
                 # only a candidate at or above the threshold can be accepted
                 order = order[probs[1 + order] >= self.threshold]
             verified = False
             for cand in order:
                 check = verify_pair(
-                    features, self._place_features[int(cand)], ratio=self.ratio,
+                    features, self.verification_store.get(int(cand)), ratio=self.ratio,
                     min_inliers=self.min_inliers, random_state=self.random_state,
                 )
                 if geometric is None or check.accepted:
@@ -386,7 +519,9 @@ class LoopClosureDetector:
             # ranking score: the weakest link of the run, so "score >= t" means all k frames pass
             score = min(s for _, s, _ in run) if consistent else -np.inf
             accepted = consistent and all(d for _, _, d in run)
-        self._pending.append((frame_id, obs.astype(np.uint8, copy=True), features, desc))
+        # features are kept only when they will be verified against
+        kept = features if self.geometric_verification else None
+        self._pending.append((int(frame_id), obs.astype(np.uint8, copy=True), kept, desc))
         self._n_frames += 1
         return LoopClosureResult(
             frame=int(frame_id), best_place=best, best_frame=int(best_frame), probability=prob,
@@ -394,3 +529,258 @@ class LoopClosureDetector:
             accepted=accepted, n_places=n_places, geometric=geometric, consistent=consistent,
             inference_ms=inference_ms, log_posterior=log_post,
         )
+
+    # ----------------------------------------------------------------------------------
+    # state export / import (checkpoints of long runs)
+    def _map_identity(self) -> dict[str, Any]:
+        fm = self.fabmap
+        return {"class": type(fm).__name__, "n_words": int(fm.n_words),
+                "smoothing": float(fm.smoothing), "model": getattr(fm, "model", None),
+                "new_place": getattr(fm, "new_place", None)}
+
+    def get_state(self) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        """Everything needed to continue this run elsewhere, as arrays and JSON parameters.
+
+        The map is not saved itself: the places' observations are, and :meth:`from_state`
+        adds them again, in the same order, to a freshly built map, which makes it equal to
+        this one. A file-backed verification store is synced and referenced (see
+        :meth:`VerificationStore.get_state`); an in-RAM one is included.
+
+        Returns
+        -------
+        arrays : dict of str to ndarray
+            Numeric arrays only (``save_npz`` can write them without pickle).
+        params : dict
+            JSON-serialisable: constructor parameters, frame counter, map identity, store.
+
+        Raises
+        ------
+        ValueError
+            ``random_state`` is not an integer (a generator cannot be saved).
+        """
+        rs = self.random_state
+        if isinstance(rs, bool) or not isinstance(rs, numbers.Integral):
+            raise ValueError(f"random_state must be an integer to save the detector state, got {rs!r}")
+        config = {k: getattr(self, k) for k in _STATE_PARAMS}
+        config["random_state"] = int(rs)
+        n_places = len(self._place_first_frame)
+        arrays: dict[str, np.ndarray] = {
+            "place_frames": np.array(self._place_first_frame, dtype=np.int64),
+            "place_bits_indptr": np.frombuffer(self._place_bits_indptr, dtype=np.int64).copy(),
+            "place_bits": np.frombuffer(self._place_bits, dtype=self._bits_dtype).copy()
+            if len(self._place_bits) else np.zeros(0, self._bits_dtype),
+        }
+        # the window queue
+        V = int(self.fabmap.n_words)
+        pend = list(self._pending)
+        arrays["pending_frames"] = np.array([p[0] for p in pend], dtype=np.int64)
+        arrays["pending_obs"] = (np.vstack([p[1] for p in pend]) if pend else np.zeros((0, V), np.uint8))
+        feats = [p[2] for p in pend]
+        has = np.array([f is not None for f in feats], dtype=bool)
+        arrays["pending_has_features"] = has
+        kept = [f for f in feats if f is not None]
+        if kept:
+            arrays["pending_kp_indptr"] = np.concatenate([[0], np.cumsum([f.n for f in kept])]).astype(np.int64)
+            arrays["pending_keypoints"] = np.vstack([f.keypoints for f in kept])
+            arrays["pending_descriptors"] = np.vstack([f.descriptors for f in kept])
+        if self._descriptors is not None:
+            arrays["pending_descriptor"] = (np.vstack([p[3] for p in pend]) if pend else np.zeros((0, 0)))
+            arrays["descriptor_matrix"] = np.array(self._descriptors.matrix, dtype=np.float64)
+        # consistency, motion prior, sequence matcher
+        rec = list(self._recent)
+        arrays["recent_best"] = np.array([r[0] for r in rec], dtype=np.int64)
+        arrays["recent_score"] = np.array([r[1] for r in rec], dtype=np.float64)
+        arrays["recent_detection"] = np.array([r[2] for r in rec], dtype=bool)
+        if self._prev_log_post is not None:
+            arrays["prev_log_posterior"] = np.asarray(self._prev_log_post, dtype=np.float64)
+        if self._sequence is not None:
+            arrays["sequence_velocities"] = np.asarray(self._sequence.velocities, dtype=np.float64)
+            rows = list(self._sequence_inputs)
+            arrays["sequence_rows_indptr"] = np.concatenate([[0], np.cumsum([r.size for r in rows])]).astype(np.int64)
+            arrays["sequence_rows"] = (np.concatenate(rows).astype(np.float64) if rows else np.zeros(0))
+        params: dict[str, Any] = {
+            "version": STATE_VERSION, "config": config, "n_frames": int(self._n_frames),
+            "n_places": n_places, "map": self._map_identity(),
+            "pending_features_binary": bool(kept[0].binary) if kept else None,
+            "seed_batches": [int(b) for b in self._seed_batches],
+            "store": None,
+        }
+        if self.verification_store is not None:
+            s_arrays, s_params = self.verification_store.get_state()
+            arrays.update({f"store_{k}": v for k, v in s_arrays.items()})
+            params["store"] = s_params
+        return arrays, params
+
+    @classmethod
+    def from_state(cls, arrays: dict, params: dict, fabmap: FabMap, *,
+                   verification_store_path: str | os.PathLike | None = None) -> "LoopClosureDetector":
+        """Rebuild a detector from :meth:`get_state`.
+
+        Parameters
+        ----------
+        arrays, params
+            As returned by :meth:`get_state` (or read back by :meth:`load_state`).
+        fabmap : FabMap, FabMap2, FabMapLUT or FabMapFBO
+            A freshly built, empty map of the same class and parameters (and training
+            samples) as the one the state was taken from; the state's places are added to it.
+        verification_store_path : path-like, optional
+            Where a file-backed verification store now lives, if it moved.
+
+        Returns
+        -------
+        LoopClosureDetector
+
+        Raises
+        ------
+        FormatError
+            Inconsistent or incomplete state, or a newer state version.
+        ValueError
+            ``fabmap`` is not empty or not of the state's kind.
+        """
+        if not isinstance(params, dict) or int(params.get("version", 0)) < 1:
+            raise FormatError("not a loop-closure detector state")
+        if int(params["version"]) > STATE_VERSION:
+            raise FormatError(f"loop-closure state version {params['version']} is newer than this "
+                              f"fabplace understands ({STATE_VERSION}); upgrade fabplace")
+        if fabmap.n_places:
+            raise ValueError(f"from_state needs an empty map; this one has {fabmap.n_places} places")
+        try:
+            config = dict(params["config"])
+            ident = params["map"]
+            vel = arrays.get("sequence_velocities")
+            det = cls(fabmap, **config, sequence_velocities=vel)
+            mine = det._map_identity()
+            if mine != ident:
+                diff = sorted(k for k in ident if ident.get(k) != mine.get(k))
+                what = ", ".join(f"{k}: {ident.get(k)!r} then, {mine.get(k)!r} now" for k in diff)
+                raise ValueError(f"the state was taken with another map ({what})")
+            frames = np.asarray(arrays["place_frames"], dtype=np.int64)
+            indptr = np.asarray(arrays["place_bits_indptr"], dtype=np.int64)
+            bits = np.asarray(arrays["place_bits"]).astype(np.int64)
+            n = int(params["n_places"])
+            V = int(fabmap.n_words)
+            if frames.shape != (n,) or indptr.shape != (n + 1,) or indptr[0] != 0 \
+                    or np.any(np.diff(indptr) < 0) or indptr[-1] != bits.size \
+                    or (bits.size and (bits.min() < 0 or bits.max() >= V)):
+                raise FormatError("loop-closure state: the places' observations are inconsistent")
+            store = None
+            if params.get("store") is not None:
+                s_arrays = {k[len("store_"):]: v for k, v in arrays.items() if k.startswith("store_")}
+                store = VerificationStore.from_state(s_arrays, params["store"], path=verification_store_path)
+                if store.n_places != n:
+                    raise FormatError(f"loop-closure state: the verification store holds {store.n_places} "
+                                      f"places, the map {n}")
+            if det.geometric_verification and store is None:
+                raise FormatError("loop-closure state: verification is on but the state has no verification store")
+            det.verification_store = store
+            desc_matrix = arrays.get("descriptor_matrix")
+            if det._descriptors is not None:
+                if desc_matrix is None or desc_matrix.ndim != 2 or desc_matrix.shape[0] != n:
+                    raise FormatError("loop-closure state: descriptor fusion is on but the places' "
+                                      "descriptors are missing or of the wrong size")
+            # add the places again in the batches the run added them (seeded places as their
+            # add_places batches, then one per frame), so that the map's internal bookkeeping
+            # (e.g. FabMap2's running normaliser) is the same too
+            seeds = [int(b) for b in params.get("seed_batches", [])]
+            if any(b < 1 for b in seeds) or sum(seeds) > n:
+                raise FormatError("loop-closure state: invalid seed batches")
+            batches = seeds + [1] * (n - sum(seeds))
+            start = 0
+            for size in batches:
+                rows = np.zeros((size, V), dtype=np.uint8)
+                for r in range(size):
+                    rows[r, bits[indptr[start + r]: indptr[start + r + 1]]] = 1
+                fabmap.add(rows, frame_ids=frames[start: start + size].tolist())
+                start += size
+            det._seed_batches = seeds
+            det._place_first_frame = frames.tolist()
+            det._place_bits.frombytes(bits.astype(det._bits_dtype).tobytes())
+            det._place_bits_indptr = array("q", indptr.tolist())
+            if det._descriptors is not None and n:
+                det._descriptors.add(desc_matrix)
+            # the window queue
+            p_frames = np.asarray(arrays["pending_frames"], dtype=np.int64)
+            p_obs = np.asarray(arrays["pending_obs"], dtype=np.uint8)
+            has = np.asarray(arrays["pending_has_features"], dtype=bool)
+            k = p_frames.size
+            if p_obs.shape != (k, V) or has.shape != (k,):
+                raise FormatError("loop-closure state: the window queue is inconsistent")
+            feats: list = [None] * k
+            if has.any():
+                kp_ptr = np.asarray(arrays["pending_kp_indptr"], dtype=np.int64)
+                kp = arrays["pending_keypoints"]
+                dsc = arrays["pending_descriptors"]
+                binary = bool(params["pending_features_binary"])
+                if kp_ptr.shape != (int(has.sum()) + 1,) or kp_ptr[-1] != kp.shape[0] or kp.shape[0] != dsc.shape[0]:
+                    raise FormatError("loop-closure state: the window queue's features are inconsistent")
+                for j, slot in enumerate(np.flatnonzero(has)):
+                    a, b = int(kp_ptr[j]), int(kp_ptr[j + 1])
+                    feats[slot] = Features(kp[a:b], dsc[a:b], binary)
+            p_desc = arrays.get("pending_descriptor") if det._descriptors is not None else None
+            if det._descriptors is not None and (p_desc is None or p_desc.shape[0] != k):
+                raise FormatError("loop-closure state: the window queue's descriptors are missing")
+            for j in range(k):
+                det._pending.append((int(p_frames[j]), p_obs[j].copy(), feats[j],
+                                     None if p_desc is None else np.array(p_desc[j], dtype=np.float64)))
+            # consistency, motion prior, sequence matcher
+            for b, sc, d in zip(arrays["recent_best"], arrays["recent_score"], arrays["recent_detection"]):
+                det._recent.append((int(b), float(sc), bool(d)))
+            if "prev_log_posterior" in arrays:
+                det._prev_log_post = np.array(arrays["prev_log_posterior"], dtype=np.float64)
+            if det._sequence is not None:
+                r_ptr = np.asarray(arrays["sequence_rows_indptr"], dtype=np.int64)
+                r_val = np.asarray(arrays["sequence_rows"], dtype=np.float64)
+                if r_ptr.ndim != 1 or r_ptr[0] != 0 or r_ptr[-1] != r_val.size:
+                    raise FormatError("loop-closure state: the sequence rows are inconsistent")
+                for a, b in zip(r_ptr[:-1], r_ptr[1:]):
+                    row_in = r_val[int(a): int(b)].copy()
+                    det._sequence_inputs.append(row_in)
+                    det._sequence.push(row_in)  # its state is a function of these rows
+            det._n_frames = int(params["n_frames"])
+        except FormatError:
+            raise
+        except KeyError as exc:
+            raise FormatError(f"loop-closure state lacks {exc}") from exc
+        except TypeError as exc:
+            raise FormatError(f"invalid loop-closure state ({exc})") from exc
+        return det
+
+    def save_state(self, path: str | os.PathLike) -> Path:
+        """Write :meth:`get_state` to an ``.npz`` atomically (kind ``loop_closure_state``).
+
+        A file-backed verification store is synced first and stays where it is (the state
+        names it); keep the two together.
+
+        Parameters
+        ----------
+        path : path-like
+            Destination; ``.npz`` is appended if missing.
+
+        Returns
+        -------
+        Path
+            The path written.
+        """
+        arrays, params = self.get_state()
+        return save_npz(path, STATE_KIND, arrays, format_version=STATE_VERSION, params=params)
+
+    @classmethod
+    def load_state(cls, path: str | os.PathLike, fabmap: FabMap, *,
+                   verification_store_path: str | os.PathLike | None = None) -> "LoopClosureDetector":
+        """Read a state written by :meth:`save_state`; see :meth:`from_state`.
+
+        Raises
+        ------
+        FormatError
+            Missing, corrupt, foreign or newer file, or an inconsistent state.
+        ValueError
+            ``fabmap`` is not empty or not of the kind the state was taken with.
+        """
+        arrays, header = load_npz(path, STATE_KIND, max_version=STATE_VERSION,
+                                  required=("place_frames", "place_bits_indptr", "place_bits"))
+        params = dict(header["params"])
+        params.setdefault("version", header["format_version"])
+        try:
+            return cls.from_state(arrays, params, fabmap, verification_store_path=verification_store_path)
+        except FormatError as exc:
+            raise FormatError(f"{path}: {exc}") from exc

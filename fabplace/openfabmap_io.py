@@ -27,13 +27,13 @@ from __future__ import annotations
 
 import logging
 import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
 from .chow_liu import ChowLiuTree
 from .exceptions import FormatError
+from .io import make_temp_file, publish_temp_file
 from .vocabulary import Vocabulary
 
 logger = logging.getLogger(__name__)
@@ -78,8 +78,9 @@ def _write_matrix(path, node: str, mat: np.ndarray) -> Path:
     cv2 = _cv2()
     path = Path(path)
     suffix = _storage_suffix(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=suffix, dir=path.parent)
+    # same naming as fabplace.io.atomic_write (writer pid inside), so a writer killed
+    # mid-save leaves a file the next save recognises as stale and removes
+    fd, tmp = make_temp_file(path, suffix=suffix)
     os.close(fd)
     try:
         fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
@@ -91,10 +92,7 @@ def _write_matrix(path, node: str, mat: np.ndarray) -> Path:
             fs.release()
         with open(tmp, "rb+") as fh:  # flush to disk before the rename makes it visible
             os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp files are 0600
-        os.replace(tmp, path)
+        publish_temp_file(tmp, path)
     except BaseException:
         try:
             os.unlink(tmp)
@@ -105,8 +103,25 @@ def _write_matrix(path, node: str, mat: np.ndarray) -> Path:
     return path
 
 
+# single-channel FileStorage element codes and their numpy types
+_DT_CODES = {"u": np.uint8, "c": np.int8, "w": np.uint16, "s": np.int16, "i": np.int32,
+             "f": np.float32, "d": np.float64, "h": np.float16}
+
+
+def _cv_message(exc) -> str:
+    """The useful last line of a cv2 error (cv2 sometimes wraps it in SystemError)."""
+    cause = exc.__cause__ if isinstance(exc, SystemError) and exc.__cause__ else exc
+    text = str(cause).strip()
+    return " ".join(text.splitlines()[-1].split())[:200] if text else type(cause).__name__
+
+
 def _read_matrix(path, node: str) -> np.ndarray:
-    """Read matrix node ``node`` of a FileStorage file; FormatError naming the file on failure."""
+    """Read matrix node ``node`` of a FileStorage file; FormatError naming the file on failure.
+
+    ``rows``, ``cols``, ``dt`` and the number of ``data`` values are checked before OpenCV
+    builds the matrix, so a header that disagrees with its data, an unknown element type or
+    absurd sizes give a clear message (and no huge allocation) instead of a cv2 assertion.
+    """
     cv2 = _cv2()
     path = Path(path)
     if not path.is_file():
@@ -114,11 +129,10 @@ def _read_matrix(path, node: str) -> np.ndarray:
                           f"with node {node!r})")
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except (cv2.error, SystemError) as exc:
+    except (cv2.error, SystemError, UnicodeDecodeError) as exc:
         # cv2 reports parse errors as cv2.error, sometimes wrapped in SystemError
-        cause = exc.__cause__ if isinstance(exc, SystemError) and exc.__cause__ else exc
-        msg = str(cause).strip().splitlines()[-1] if str(cause).strip() else type(cause).__name__
-        raise FormatError(f"{path}: not a readable OpenCV FileStorage file ({msg})") from exc
+        raise FormatError(f"{path}: not a readable OpenCV FileStorage file "
+                          f"({_cv_message(exc)})") from exc
     try:
         if not fs.isOpened():
             raise FormatError(f"{path}: OpenCV could not open the file as FileStorage")
@@ -126,27 +140,40 @@ def _read_matrix(path, node: str) -> np.ndarray:
         if n.empty() or n.isNone():
             top = fs.root().keys() if fs.root().isMap() else []
             raise FormatError(f"{path} has no node {node!r} (nodes present: "
-                              f"{', '.join(map(repr, top)) or 'none'})")
+                              f"{', '.join(map(repr, top[:10])) or 'none'})")
         if not n.isMap():
             raise FormatError(f"{path}: node {node!r} is not an !!opencv-matrix")
+        rows, cols, dt, data = (n.getNode(k) for k in ("rows", "cols", "dt", "data"))
+        if not (rows.isInt() and cols.isInt()):
+            raise FormatError(f"{path}: node {node!r} is not a 2-D !!opencv-matrix (integer "
+                              "'rows' and 'cols' are required)")
+        r, c = int(rows.real()), int(cols.real())
+        if r < 0 or c < 0:
+            raise FormatError(f"{path}: node {node!r} has negative size rows={r}, cols={c}")
+        code = dt.string() if dt.isString() else None
+        if code not in _DT_CODES:
+            raise FormatError(f"{path}: node {node!r} has element type dt={code!r}; expected a "
+                              f"single-channel type, one of {', '.join(_DT_CODES)}")
+        if data.isSeq() and data.size() != r * c:
+            raise FormatError(f"{path}: node {node!r} declares rows={r} x cols={c} = {r * c} "
+                              f"values but its data holds {data.size()}")
+        if r == 0:  # cv2 returns None for a 0-row matrix; keep its column count
+            return np.zeros((0, c), dtype=_DT_CODES[code])
         mat = n.mat()
         if mat is None:
-            rows, cols = n.getNode("rows"), n.getNode("cols")
-            # cv2 returns None for a 0-row matrix; keep its column count
-            if rows.isInt() and cols.isInt() and int(rows.real()) == 0:
-                dt = n.getNode("dt").string() if n.getNode("dt").isString() else "f"
-                dtype = {"u": np.uint8, "c": np.int8, "w": np.uint16, "s": np.int16,
-                         "i": np.int32, "f": np.float32, "d": np.float64}.get(dt, np.float32)
-                return np.zeros((0, int(cols.real())), dtype=dtype)
             raise FormatError(f"{path}: node {node!r} is not a readable !!opencv-matrix")
+    except (cv2.error, SystemError, UnicodeDecodeError) as exc:
+        # UnicodeDecodeError: the bindings decode node names and strings as UTF-8
+        raise FormatError(f"{path}: node {node!r} is not a readable !!opencv-matrix "
+                          f"({_cv_message(exc)})") from exc
     finally:
         fs.release()
     mat = np.asarray(mat)
     if mat.ndim == 1:  # a single-column cv::Mat comes back as (rows,) in some builds
         mat = mat[:, None]
-    if mat.ndim != 2:
+    if mat.ndim != 2 or mat.shape != (r, c):
         raise FormatError(f"{path}: node {node!r} has shape {mat.shape}; expected a "
-                          "single-channel 2-D matrix")
+                          f"single-channel ({r}, {c}) matrix")
     return mat
 
 
@@ -232,7 +259,8 @@ def read_chow_liu_tree(path: str | os.PathLike) -> ChowLiuTree:
     ------
     FormatError
         Missing or unparsable file, no node, not 4 rows, not float, NaN/inf, or invalid tree
-        (bad parent indices, probabilities outside [0, 1]).
+        (bad parent indices, probabilities outside [0, 1], or degenerate probabilities that
+        FAB-MAP cannot use: see :meth:`ChowLiuTree.degenerate_words`).
     """
     mat = _read_matrix(path, TREE_NODE)
     _require_float(path, TREE_NODE, mat, (np.float64, np.float32))
@@ -241,9 +269,21 @@ def read_chow_liu_tree(path: str | os.PathLike) -> ChowLiuTree:
                           "have 4 rows (parent, p, p|parent=1, p|parent=0) and V >= 1 columns")
     _require_finite(path, TREE_NODE, mat)
     try:
-        return ChowLiuTree.from_openfabmap(mat.astype(np.float64))
+        tree = ChowLiuTree.from_openfabmap(mat.astype(np.float64))
     except (ValueError, TypeError) as exc:
         raise FormatError(f"{path}: node 'ChowLiuTree' is not a valid tree: {exc}") from exc
+    # openFABMAP smooths every probability into (0, 1); exact 0s and 1s that make FAB-MAP's
+    # terms 0/0 mean a damaged or hand-made file, and would otherwise only fail later,
+    # inside FAB-MAP, with a message that no longer names this file
+    bad = tree.degenerate_words()
+    if bad.size:
+        q = int(bad[0])
+        raise FormatError(
+            f"{path}: node 'ChowLiuTree' is degenerate: {bad.size} word(s) (first: word {q}, "
+            f"p = {tree.p_[q]:g}, p|parent=1 = {tree.p_given_parent_present_[q]:g}, "
+            f"p|parent=0 = {tree.p_given_parent_absent_[q]:g}) have probabilities of exactly 0 "
+            "or 1 that make FAB-MAP's observation model 0/0 (openFABMAP trees are smoothed)")
+    return tree
 
 
 def write_chow_liu_tree(path: str | os.PathLike, tree: ChowLiuTree) -> Path:
@@ -426,15 +466,17 @@ def read_text_results(path: str | os.PathLike) -> np.ndarray:
         raise FormatError(f"{path}: cannot read as text ({exc})") from exc
     rows = [line.split() for line in text.splitlines() if line.strip()]
     n = len(rows)
-    M = np.zeros((n, n), dtype=np.float64)
+    # check the shape before allocating n x n (a long file of short lines would ask for GBs)
     for i, toks in enumerate(rows):
         if len(toks) != n:
             raise FormatError(f"{path}: line {i + 1} has {len(toks)} values; openFABMAP's "
                               f"results are a square matrix ({n} lines, so {n} values each)")
+    M = np.zeros((n, n), dtype=np.float64)
+    for i, toks in enumerate(rows):
         try:
             M[i] = [float(t) for t in toks]
         except ValueError as exc:
-            raise FormatError(f"{path}: line {i + 1}: {exc}") from None
+            raise FormatError(f"{path}: line {i + 1}: {str(exc)[:120]}") from None
     if not np.isfinite(M).all():
         raise FormatError(f"{path}: contains NaN or inf")
     if n and M.min() < 0:

@@ -10,6 +10,7 @@ import numpy as np
 
 from .chow_liu import ChowLiuTree
 from .encoder import ObservationEncoder
+from .exceptions import FormatError
 from .features import make_extractor
 from .images import read_image
 from .io import load_observations
@@ -213,14 +214,20 @@ def load_models(directory=None, name: str = DEFAULT_MODEL_NAME) -> Models:
         Defaults to the shipped ``vocab/``.
     name : str
         File stem.
+
+    Raises
+    ------
+    FormatError
+        A file is missing, unreadable or invalid, or the three disagree on the number of
+        observation bits; the message names the file (or the bundle).
     """
     directory = Path(directory) if directory is not None else shipped_model_dir()
     encoder = ObservationEncoder.load(directory / f"{name}.encoder.npz")
     tree = ChowLiuTree.load(directory / f"{name}.tree.npz")
     X, _ = load_observations(directory / f"{name}.train.npz")
     if tree.n_words_ != encoder.n_bits or X.shape[1] != encoder.n_bits:
-        raise ValueError(
-            f"models in {directory} disagree: encoder has {encoder.n_bits} bits, tree "
+        raise FormatError(
+            f"models {directory / name}.*.npz disagree: encoder has {encoder.n_bits} bits, tree "
             f"{tree.n_words_}, training observations {X.shape[1]}"
         )
     return Models(encoder=encoder, tree=tree, training_observations=X, source=str(directory / name))

@@ -27,6 +27,7 @@ from sklearn.utils import check_random_state
 
 from . import io as _io
 from .exceptions import FormatError, NotFittedError
+from .threads import limit_threads
 
 logger = logging.getLogger(__name__)
 
@@ -546,16 +547,23 @@ class Vocabulary(BaseEstimator):
             "fitting %d-word %s vocabulary on %d of %d descriptors (D=%d)",
             k, metric, x.shape[0], n_total, d,
         )
-        if metric == "euclidean" and self.algorithm == "hierarchical":
-            if branching is None:
-                branching = max(2, int(np.ceil(np.sqrt(k))))
-            words, inertia, n_iter = _fit_hierarchical(
-                x, k, branching, max_iter, n_init, batch_size, rng
-            )
-        elif metric == "euclidean":
-            words, inertia, n_iter = self._fit_kmeans(x, k, batch_size, max_iter, n_init, rng)
-        else:
-            words, inertia, n_iter = self._fit_kmajority(x, k, max_iter, n_init, rng)
+        if metric == "euclidean" and self.algorithm == "minibatch":
+            import sklearn.cluster  # noqa: F401  (its OpenMP pool must be loaded to be limited)
+        elif metric == "hamming":
+            from ._kernels import hamming  # noqa: F401  (the same for numba's pool)
+        # BLAS / OpenMP / numba threads only on free CPUs: on a loaded machine helper threads
+        # stall every one of the thousands of small calls here (fabplace.threads)
+        with limit_threads():
+            if metric == "euclidean" and self.algorithm == "hierarchical":
+                if branching is None:
+                    branching = max(2, int(np.ceil(np.sqrt(k))))
+                words, inertia, n_iter = _fit_hierarchical(
+                    x, k, branching, max_iter, n_init, batch_size, rng
+                )
+            elif metric == "euclidean":
+                words, inertia, n_iter = self._fit_kmeans(x, k, batch_size, max_iter, n_init, rng)
+            else:
+                words, inertia, n_iter = self._fit_kmajority(x, k, max_iter, n_init, rng)
 
         self.words_ = words
         self.n_words_ = int(k)
@@ -785,7 +793,10 @@ class Vocabulary(BaseEstimator):
             return out
         nonempty = [a for a in items if a.shape[0]]
         # One quantisation call over all images amortises BLAS / kernel overhead.
-        labels = self.quantize(np.concatenate(nonempty, axis=0))
+        if self.metric_ == "hamming":
+            from ._kernels import hamming  # noqa: F401  (numba's pool, limited below)
+        with limit_threads():
+            labels = self.quantize(np.concatenate(nonempty, axis=0))
         rows = np.repeat(np.arange(len(items)), sizes)
         out[rows, labels] = 1
         return out
@@ -877,12 +888,10 @@ class Vocabulary(BaseEstimator):
         arrays, header = _io.load_npz(
             path, FORMAT_KIND, max_version=FORMAT_VERSION, required=("words",)
         )
-        p = header.get("params", {})
+        p = _io.HeaderParams(header["params"], path)
         words = arrays["words"]
-        metric = p.get("metric")
-        if metric not in ("euclidean", "hamming"):
-            raise FormatError(f"{path}: vocabulary header has invalid metric {metric!r}")
-        if words.ndim != 2 or words.shape[0] < 1:
+        metric = p.choice("metric", ("euclidean", "hamming"))
+        if words.ndim != 2 or words.shape[0] < 1 or words.shape[1] < 1:
             raise FormatError(f"{path}: words array has invalid shape {words.shape}")
         expected_dtype = np.uint8 if metric == "hamming" else np.float32
         if words.dtype != expected_dtype:
@@ -890,16 +899,17 @@ class Vocabulary(BaseEstimator):
                 f"{path}: {metric} vocabulary words must be {np.dtype(expected_dtype)}; "
                 f"got {words.dtype}"
             )
-        if p.get("descriptor_size") != words.shape[1] or p.get("n_words") != words.shape[0]:
+        n_words = p.integer("n_words", low=1)
+        size = p.integer("descriptor_size", low=1)
+        if (n_words, size) != words.shape:
             raise FormatError(
-                f"{path}: header says {p.get('n_words')} words of size {p.get('descriptor_size')} "
+                f"{path}: header says {n_words} words of size {size} "
                 f"but the words array has shape {words.shape}"
             )
         if words.dtype.kind == "f" and not np.isfinite(words).all():
             raise FormatError(f"{path}: words contain NaN or infinite values")
-        est = dict(p.get("estimator_params") or {})
-        valid = set(cls._get_param_names())
-        est = {k: v for k, v in est.items() if k in valid}
+        est = _saved_estimator_params(p.section("estimator_params", default={}),
+                                      set(cls._get_param_names()))
         est.setdefault("n_words", words.shape[0])
         est.setdefault("metric", metric)
         voc = cls(**est)
@@ -907,14 +917,36 @@ class Vocabulary(BaseEstimator):
         voc.n_words_ = int(words.shape[0])
         voc.metric_ = metric
         voc.descriptor_size_ = int(words.shape[1])
-        for attr, key, typ in (
-            ("inertia_", "inertia", float),
-            ("n_iter_", "n_iter", int),
-            ("n_training_descriptors_", "n_training_descriptors", int),
-        ):
-            if p.get(key) is not None:
-                setattr(voc, attr, typ(p[key]))
+        inertia = p.real("inertia", low=0.0, default=None, none_ok=True)
+        n_iter = p.integer("n_iter", low=0, default=None, none_ok=True)
+        n_train = p.integer("n_training_descriptors", low=0, default=None, none_ok=True)
+        for attr, value in (("inertia_", inertia), ("n_iter_", n_iter),
+                            ("n_training_descriptors_", n_train)):
+            if value is not None:
+                setattr(voc, attr, value)
         return voc
+
+
+def _saved_estimator_params(p, valid: set) -> dict:
+    """The constructor parameters stored with a vocabulary, checked as ``fit`` would.
+
+    Unknown names are dropped (older or newer files); a known one with a value ``fit``
+    would refuse is a FormatError naming the file, so a refit of a loaded vocabulary
+    cannot fail on a damaged header.
+    """
+    est = {}
+    for key in ("n_words", "max_descriptors", "batch_size", "max_iter", "n_init"):
+        if key in p:
+            est[key] = p.integer(key, low=1)
+    if "metric" in p:
+        est["metric"] = p.choice("metric", _METRICS)
+    if "algorithm" in p:
+        est["algorithm"] = p.choice("algorithm", _ALGORITHMS)
+    if "branching" in p:
+        est["branching"] = p.integer("branching", low=2, none_ok=True)
+    if "random_state" in p:  # what numpy's RandomState accepts as a seed
+        est["random_state"] = p.integer("random_state", low=0, high=2**32 - 1, none_ok=True)
+    return {k: v for k, v in est.items() if k in valid}
 
 
 def _euclidean_nearest(x: np.ndarray, words: np.ndarray) -> np.ndarray:

@@ -167,3 +167,12 @@ def test_fuzz_raw_override_text(text):
         resolve_config([text])
     except ConfigError as exc:
         assert "\n" not in str(exc)
+
+
+def test_image_max_side_default_matches_the_reader():
+    from fabplace.images import DEFAULT_MAX_SIDE
+
+    assert DEFAULT_CONFIG["image"]["max_side"] == DEFAULT_MAX_SIDE
+    assert resolve_config(["image.max_side=0"])["image"]["max_side"] == 0
+    with pytest.raises(ConfigError, match="image.max_side must be an integer >= 0"):
+        resolve_config(["image.max_side=-5"])

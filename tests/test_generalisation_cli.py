@@ -5,6 +5,7 @@
 Every expected figure is computed here independently (numpy thumbnails, brute-force maps),
 never copied from a run. Tests on ../shared/data skip with a reason when it is absent.
 """
+import dataclasses
 import hashlib
 import json
 from pathlib import Path
@@ -71,7 +72,7 @@ def cached_encoding():
     reference images the evaluation already did)."""
     from fabplace.features import _OpenCVExtractor
 
-    original = ObservationEncoder.encode_many
+    original = ObservationEncoder.encode_batch
     original_extract = _OpenCVExtractor.extract
 
     def extract(self, image):
@@ -82,15 +83,16 @@ def cached_encoding():
             _EXTRACTED[key] = original_extract(self, image)
         return _EXTRACTED[key]
 
-    def encode_many(self, images, *, progress=False, desc="encoding"):
-        key = (_encoder_fingerprint(self), tuple(str(p) for p in images))
+    def encode_batch(self, images, *, on_bad_image="error", progress=False, desc="encoding"):
+        key = (_encoder_fingerprint(self), tuple(str(p) for p in images), on_bad_image)
         if key not in _ENCODED:
-            _ENCODED[key] = original(self, images, progress=progress, desc=desc)
-        obs, feats = _ENCODED[key]
-        return obs.copy(), list(feats)
+            _ENCODED[key] = original(self, images, on_bad_image=on_bad_image, progress=progress, desc=desc)
+        batch = _ENCODED[key]
+        return dataclasses.replace(batch, observations=batch.observations.copy(), features=list(batch.features),
+                                   skipped=dict(batch.skipped), infos=list(batch.infos))
 
     with pytest.MonkeyPatch.context() as mp:
-        mp.setattr(ObservationEncoder, "encode_many", encode_many)
+        mp.setattr(ObservationEncoder, "encode_batch", encode_batch)
         mp.setattr(_OpenCVExtractor, "extract", extract)
         yield
 

@@ -66,9 +66,19 @@ def _jsonable(v):
 
 
 class _DescriptorBase:
-    """get_params / set_params / repr / equality shared by the descriptors."""
+    """get_params / set_params / repr / equality shared by the descriptors.
+
+    Attributes
+    ----------
+    name : str
+        Registry name.
+    needs_colour : bool
+        True for descriptors that only take RGB images; the observation encoder then gives
+        them a grey frame as the neutral image R = G = B (``fabplace.encoder.descriptor_input``).
+    """
 
     name: str = ""
+    needs_colour: bool = False
 
     @classmethod
     def _param_names(cls) -> list[str]:

@@ -90,6 +90,11 @@ class ColourHistogram(_DescriptorBase):
     ----------
     name : str
         ``"colour"``.
+    needs_colour : bool
+        True: :meth:`compute` refuses grey images; the observation encoder gives it a grey
+        frame as the neutral image R = G = B (:func:`fabplace.images.as_rgb`), whose
+        histogram has R, G, B and L equal to the grey histogram, all of S in bin 0 and an
+        all-zero hue histogram.
 
     Notes
     -----
@@ -100,6 +105,7 @@ class ColourHistogram(_DescriptorBase):
     """
 
     name = "colour"
+    needs_colour = True
 
     def __init__(
         self,
@@ -145,7 +151,8 @@ class ColourHistogram(_DescriptorBase):
         img = as_image(image)
         if img.ndim != 3:
             raise ImageError(
-                f"colour histogram needs an RGB image (H, W, 3), got {tuple(shape)}"
+                f"colour histogram needs an RGB image (H, W, 3), got {tuple(shape)} (for a grey "
+                "image use fabplace.images.as_rgb, as the observation encoder does)"
             )
         n_pix = img.shape[0] * img.shape[1]
         planes: dict[str, np.ndarray] = {"r": img[..., 0], "g": img[..., 1], "b": img[..., 2]}

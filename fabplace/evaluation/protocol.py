@@ -2,13 +2,18 @@
 traverse against a reference traverse. Both write the same family of outputs."""
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
+import os
 import time
-from typing import Any, Sequence
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
 
 import numpy as np
 
 from ..fabmap import FabMap
+from ..io import save_npz
 from ..loop_closure import LoopClosureDetector, LoopClosureResult
 from ..posterior import log_posterior, posterior
 from ..progress import progress_bar
@@ -108,9 +113,12 @@ def sequence_velocities(config: dict) -> np.ndarray:
     return default_velocities(reverse=bool(config["sequence"]["reverse"]))
 
 
-def build_detector(fabmap: FabMap, config: dict) -> LoopClosureDetector:
+def build_detector(fabmap: FabMap, config: dict, *, verification_store=None) -> LoopClosureDetector:
     """A :class:`LoopClosureDetector` from the ``loop_closure``, ``descriptor`` and
-    ``sequence`` sections of a configuration."""
+    ``sequence`` sections of a configuration.
+
+    ``verification_store`` (a :class:`~fabplace.verification_store.VerificationStore`, e.g.
+    file-backed for long runs) is passed on; default: the detector's in-RAM store."""
     lc = config["loop_closure"]
     d = config["descriptor"]
     seq = config["sequence"]
@@ -135,7 +143,25 @@ def build_detector(fabmap: FabMap, config: dict) -> LoopClosureDetector:
         sequence_velocities=sequence_velocities(config),
         sequence_temperature=float(seq["temperature"]),
         sequence_contrast_window=seq["contrast_window"],
+        verification_store=verification_store,
     )
+
+
+def skipped_result(frame: int) -> LoopClosureResult:
+    """The result recorded for a frame that was skipped (unreadable or unusable image).
+
+    The frame keeps its id; it was not compared with the map and never joins it. Marked by
+    ``n_places == -1`` (:func:`is_skipped`), with NaN probabilities, no best place and a
+    ``-inf`` score, so every metric counts it as a miss.
+    """
+    return LoopClosureResult(frame=int(frame), best_place=-1, best_frame=-1, probability=float("nan"),
+                             new_place_probability=float("nan"), log_odds=-np.inf, score=-np.inf,
+                             accepted=False, n_places=-1)
+
+
+def is_skipped(result: LoopClosureResult) -> bool:
+    """True for the placeholder of a skipped frame (:func:`skipped_result`)."""
+    return result.n_places < 0
 
 
 def run_sequence(
@@ -145,6 +171,7 @@ def run_sequence(
     *,
     descriptors: np.ndarray | None = None,
     progress: bool = False,
+    skipped=None,
 ) -> list[LoopClosureResult]:
     """Feed a sequence of observations (capture order) through ``detector``.
 
@@ -155,16 +182,315 @@ def run_sequence(
         Needed for geometric verification.
     descriptors : ndarray of shape (n_frames, D), optional
         Whole-image descriptors, needed when the detector fuses them.
+    skipped : collection of int, optional
+        Frames to leave out (images that could not be encoded): each gets
+        :func:`skipped_result`, keeps its frame id and is never added to the map. Places
+        are then not frame indices: map a result's ``log_posterior`` column ``j + 1`` to
+        ``fabmap.place_frames_[j][0]``.
 
     Returns
     -------
     list of LoopClosureResult, one per frame
+
+    See Also
+    --------
+    run_frames : the same one frame at a time from an iterator, with checkpoints (long runs).
     """
-    out = []
-    for i in progress_bar(range(len(observations)), enabled=progress, desc="loop closure"):
-        out.append(detector.process(observations[i], features=None if features is None else features[i],
-                                    descriptor=None if descriptors is None else descriptors[i], frame_id=i))
+    skip = set() if skipped is None else {int(i) for i in skipped}
+    frames = ((None, None, None) if i in skip else
+              (observations[i], None if features is None else features[i],
+               None if descriptors is None else descriptors[i]) for i in range(len(observations)))
+    return run_frames(detector, frames, total=len(observations), progress=progress,
+                      keep_log_posterior=True)
+
+
+def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool = True,
+                  start: int = 0, on_bad_image: str = "error", skipped: dict | None = None,
+                  downscaled: list | None = None) -> Iterable[tuple]:
+    """Encode images one at a time, for :func:`run_frames` (nothing is kept afterwards).
+
+    Each image is read once; its observation, local features and whole-image descriptor are
+    the same as :meth:`ObservationEncoder.encode_many` and ``compute_descriptors`` give.
+
+    Parameters
+    ----------
+    encoder : ObservationEncoder
+    images : sequence of paths or arrays
+    descriptor : object with ``compute(image)``, optional
+        The whole-image descriptor fused by the detector.
+    features : bool, default True
+        Yield the local features (False: None, when nothing verifies against them).
+    start : int, default 0
+        First image to encode (a resumed run).
+    on_bad_image : {"error", "skip"}, default "error"
+        ``"error"``: an image that cannot be read or encoded raises
+        :class:`~fabplace.exceptions.ImageError` naming it. ``"skip"``: log a warning
+        naming it and yield ``(None, None, None)``, which :func:`run_frames` records as a
+        skipped frame.
+    skipped : dict, optional
+        Receives ``{image index: reason}`` for every image skipped.
+    downscaled : list, optional
+        Receives the index of every image shrunk to the working resolution.
+
+    Yields
+    ------
+    tuple
+        ``(bits, features, descriptor)``: uint8 (n_bits,), Features or None, float (D,) or None.
+        Images are read at the encoder's working resolution (``encoder.max_side``).
+    """
+    import cv2
+
+    from ..encoder import BAD_IMAGE_POLICIES, bad_image_reason, descriptor_input
+    from ..exceptions import FabplaceError, ImageError
+
+    if on_bad_image not in BAD_IMAGE_POLICIES:
+        raise ValueError(f"on_bad_image must be one of {BAD_IMAGE_POLICIES}, got {on_bad_image!r}")
+    for k, p in enumerate(images[start:]):
+        try:
+            obs, img, info = encoder.encode_image(p)
+            desc = None if descriptor is None else descriptor.compute(descriptor_input(descriptor, img))
+        except (FabplaceError, ValueError, cv2.error) as exc:
+            reason = bad_image_reason(p, start + k, exc)
+            if on_bad_image == "error":
+                raise ImageError(reason) from exc
+            logger.warning("skipping a bad image: %s", reason)
+            if skipped is not None:
+                skipped[start + k] = reason
+            yield None, None, None
+            continue
+        if downscaled is not None and info.downscaled:
+            downscaled.append(start + k)
+        yield obs.bits, (obs.features if features else None), desc
+
+
+def run_frames(
+    detector: LoopClosureDetector,
+    frames: Iterable[tuple],
+    *,
+    start: int = 0,
+    total: int | None = None,
+    results: list[LoopClosureResult] | None = None,
+    keep_log_posterior: bool = False,
+    checkpoint_every: int = 0,
+    on_checkpoint: Callable[[LoopClosureDetector, list], None] | None = None,
+    progress: bool = False,
+) -> list[LoopClosureResult]:
+    """Feed frames from an iterator through ``detector``, one at a time, with checkpoints.
+
+    Parameters
+    ----------
+    detector : LoopClosureDetector
+    frames : iterable of (bits, features, descriptor)
+        E.g. :func:`encode_frames`; consumed lazily, so nothing but the detector's state
+        grows with the run. ``bits`` None marks a skipped frame: it gets
+        :func:`skipped_result` and the detector never sees it.
+    start : int, default 0
+        Frame id of the first frame (a resumed run continues the numbering).
+    total : int, optional
+        Number of frames in the whole run (progress bar only).
+    results : list of LoopClosureResult, optional
+        Results of the frames before ``start`` (a resumed run); appended to and returned.
+    keep_log_posterior : bool, default False
+        Keep each result's ``log_posterior`` (shape (1 + n_places,)). That is O(n_frames^2)
+        memory in all, so only for evaluation-sized runs; otherwise it is dropped.
+    checkpoint_every : int, default 0
+        Call ``on_checkpoint(detector, results)`` after every this many frames (0 = never).
+    on_checkpoint : callable, optional
+        Saves a checkpoint (e.g. :func:`save_run_checkpoint`).
+    progress : bool
+
+    Returns
+    -------
+    list of LoopClosureResult, one per frame of the whole run
+    """
+    import dataclasses
+
+    every = int(checkpoint_every)
+    if every < 0:
+        raise ValueError(f"checkpoint_every must be >= 0 frames, got {checkpoint_every}")
+    out = [] if results is None else results
+    i = int(start)
+    remaining = None if total is None else max(int(total) - int(start), 0)
+    for bits, feats, desc in progress_bar(frames, enabled=progress, desc="loop closure", total=remaining):
+        if bits is None:
+            r = skipped_result(i)
+        else:
+            r = detector.process(bits, features=feats, descriptor=desc, frame_id=i)
+        if not keep_log_posterior:
+            r = dataclasses.replace(r, log_posterior=None)
+        out.append(r)
+        i += 1
+        if every and on_checkpoint is not None and (i - start) % every == 0:
+            on_checkpoint(detector, out)
     return out
+
+
+RUN_CHECKPOINT_KIND = "run_checkpoint"
+RUN_CHECKPOINT_VERSION = 1
+
+# LoopClosureResult fields saved as columns (log_posterior is not: O(n^2))
+_RESULT_COLUMNS = {
+    "frame": np.int64, "best_place": np.int64, "best_frame": np.int64, "probability": np.float64,
+    "new_place_probability": np.float64, "log_odds": np.float64, "score": np.float64,
+    "accepted": bool, "n_places": np.int64, "inference_ms": np.float64,
+}
+
+
+def run_fingerprint(images: Sequence, models, config: dict) -> dict[str, Any]:
+    """What a checkpoint of an online run belongs to: the images, the models, the configuration.
+
+    Parameters
+    ----------
+    images : sequence of paths
+        In processing order; compared by file name (the folder may move).
+    models : Models
+        Encoder, tree and training observations.
+    config : dict
+        The resolved configuration the run uses.
+
+    Returns
+    -------
+    dict
+        JSON-serialisable: ``n_images``, ``first_image``, ``last_image`` and SHA-256 digests
+        ``images``, ``models`` and ``config``.
+    """
+    names = [Path(p).name for p in images]
+    h = hashlib.sha256()
+    enc = models.encoder
+    h.update(json.dumps(enc.get_config(), sort_keys=True, default=str).encode())
+    if enc.uses_words:
+        h.update(np.ascontiguousarray(enc.vocabulary.words_).tobytes())
+    tree = models.tree
+    for a in (tree.parent_, tree.p_, tree.p_given_parent_present_, tree.p_given_parent_absent_):
+        h.update(np.ascontiguousarray(a).tobytes())
+    X = models.training_observations
+    if X is not None:
+        h.update(np.asarray(X.shape, dtype=np.int64).tobytes())
+        h.update(np.ascontiguousarray(X, dtype=np.uint8).tobytes())
+
+    def digest(text: str) -> str:
+        return hashlib.sha256(text.encode("utf-8")).hexdigest()
+
+    return {
+        "n_images": len(names), "first_image": names[0] if names else None,
+        "last_image": names[-1] if names else None,
+        "images": digest("\n".join(names)), "models": h.hexdigest(),
+        "config": digest(json.dumps(config, sort_keys=True, default=str)),
+    }
+
+
+def save_run_checkpoint(path: str | os.PathLike, detector: LoopClosureDetector,
+                        results: Sequence[LoopClosureResult], fingerprint: dict, *,
+                        extra: dict | None = None) -> Path:
+    """Save an online run so far atomically: detector state, results, what it belongs to.
+
+    Parameters
+    ----------
+    path : path-like
+        ``.npz`` destination (written to a temporary file, then renamed).
+    detector : LoopClosureDetector
+        Its verification store, if file-backed, is synced first and referenced.
+    results : sequence of LoopClosureResult
+        One per frame processed (``log_posterior`` is not saved).
+    fingerprint : dict
+        :func:`run_fingerprint` of the run.
+    extra : dict, optional
+        JSON-serialisable notes of the caller (e.g. why frames were skipped), given back by
+        :func:`load_run_checkpoint`.
+
+    Returns
+    -------
+    Path
+    """
+    d_arrays, d_params = detector.get_state()
+    arrays = {f"detector_{k}": v for k, v in d_arrays.items()}
+    for name, dtype in _RESULT_COLUMNS.items():
+        arrays[f"result_{name}"] = np.array([getattr(r, name) for r in results], dtype=dtype)
+    arrays["result_consistent"] = np.array([-1 if r.consistent is None else int(r.consistent)
+                                            for r in results], dtype=np.int8)
+    geo = [r.geometric for r in results]
+    arrays["result_geometric"] = np.array(
+        [[-1, 0, 0] if g is None else [int(g.accepted), g.n_matches, g.n_inliers] for g in geo],
+        dtype=np.int64).reshape(-1, 3)
+    arrays["result_inlier_ratio"] = np.array([np.nan if g is None else g.inlier_ratio for g in geo])
+    params = {"detector": d_params, "fingerprint": dict(fingerprint), "n_frames_done": len(results),
+              "extra": dict(extra or {})}
+    return save_npz(path, RUN_CHECKPOINT_KIND, arrays, format_version=RUN_CHECKPOINT_VERSION, params=params)
+
+
+def load_run_checkpoint(path: str | os.PathLike, fabmap, fingerprint: dict, *,
+                        verification_store_path: str | os.PathLike | None = None,
+                        extra: dict | None = None,
+                        ) -> tuple[LoopClosureDetector, list[LoopClosureResult]]:
+    """Read a checkpoint of :func:`save_run_checkpoint` for this run and rebuild the detector.
+
+    Parameters
+    ----------
+    path : path-like
+    fabmap : FabMap or variant
+        A freshly built, empty map (as the run built it).
+    fingerprint : dict
+        :func:`run_fingerprint` of the run to resume; must equal the checkpoint's.
+    verification_store_path : path-like, optional
+        Where the file-backed verification store now is.
+    extra : dict, optional
+        Receives the ``extra`` notes saved with the checkpoint.
+
+    Returns
+    -------
+    detector : LoopClosureDetector
+    results : list of LoopClosureResult
+        Of the frames processed before the checkpoint (``log_posterior`` None).
+
+    Raises
+    ------
+    FormatError
+        Missing, corrupt or inconsistent checkpoint, or one of another run (the message says
+        whether the images, the models or the configuration differ).
+    """
+    from ..exceptions import FormatError
+    from ..geometry import GeometricCheck
+    from ..io import load_npz
+
+    arrays, header = load_npz(path, RUN_CHECKPOINT_KIND, max_version=RUN_CHECKPOINT_VERSION,
+                              required=tuple(f"result_{k}" for k in _RESULT_COLUMNS))
+    params = header["params"]
+    saved = params.get("fingerprint", {})
+    if saved.get("images") != fingerprint["images"]:
+        raise FormatError(f"{path} belongs to another image list ({saved.get('n_images')} images "
+                          f"{saved.get('first_image')}..{saved.get('last_image')}; now "
+                          f"{fingerprint['n_images']} images {fingerprint['first_image']}.."
+                          f"{fingerprint['last_image']}); resume with the same images, or delete it to start again")
+    for what in ("models", "config"):
+        if saved.get(what) != fingerprint[what]:
+            raise FormatError(f"{path} was made with other {'models' if what == 'models' else 'settings'} "
+                              f"(the {what} differ); resume with the same ones, or delete it to start again")
+    d_arrays = {k[len("detector_"):]: v for k, v in arrays.items() if k.startswith("detector_")}
+    try:
+        detector = LoopClosureDetector.from_state(d_arrays, params["detector"], fabmap,
+                                                  verification_store_path=verification_store_path)
+    except FormatError as exc:
+        raise FormatError(f"{path}: {exc}") from exc
+    except ValueError as exc:
+        raise FormatError(f"{path}: cannot rebuild the detector ({exc})") from exc
+    cols = {k: arrays[f"result_{k}"] for k in _RESULT_COLUMNS}
+    n = int(params.get("n_frames_done", -1))
+    geo, ratio, cons = arrays.get("result_geometric"), arrays.get("result_inlier_ratio"), arrays.get("result_consistent")
+    if any(c.shape != (n,) for c in cols.values()) or geo is None or geo.shape != (n, 3) \
+            or ratio is None or ratio.shape != (n,) or cons is None or cons.shape != (n,) \
+            or n - int(np.count_nonzero(cols["n_places"] < 0)) != detector.n_frames:  # skipped frames
+        raise FormatError(f"{path}: the saved results do not match the detector state")
+    results = []
+    for i in range(n):
+        g = None if geo[i, 0] < 0 else GeometricCheck(int(geo[i, 1]), int(geo[i, 2]), bool(geo[i, 0]),
+                                                       float(ratio[i]))
+        kw = {k: (bool(v[i]) if dt is bool else int(v[i]) if dt is np.int64 else float(v[i]))
+              for (k, dt), v in zip(_RESULT_COLUMNS.items(), cols.values())}
+        results.append(LoopClosureResult(**kw, geometric=g,
+                                         consistent=None if cons[i] < 0 else bool(cons[i])))
+    if extra is not None:
+        extra.update(params.get("extra", {}))
+    return detector, results
 
 
 def rescore_traverse(
@@ -344,7 +670,8 @@ def traverse_metrics(
     gt = np.asarray(ground_truth, dtype=bool)
     lp = log_posterior(log_likelihood)
     n = lp.shape[0]
-    best = np.argmax(lp[:, 1:], axis=1)
+    # a query with no finite place (a skipped frame) has no best place: -1, a miss
+    best = np.where(np.isfinite(lp[:, 1:]).any(axis=1), np.argmax(lp[:, 1:], axis=1), -1)
     det = best.copy() if candidates is None else np.asarray(candidates, dtype=np.int64)
     if det.shape != (n,):
         raise ValueError(f"candidates must have shape ({n},), got {det.shape}")

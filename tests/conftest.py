@@ -1,0 +1,107 @@
+"""Shared test configuration: the hypothesis profile and the fuzz-case counter.
+
+Hypothesis profile "ci" (loaded by default; ``pytest --hypothesis-profile=NAME`` or the
+environment variable ``FABPLACE_HYPOTHESIS_PROFILE`` picks another): derandomised, so
+every run generates the same cases and a CI failure reproduces locally; no deadline
+(shared CI machines have noisy timings); no example database (nothing written into the
+tree). Each test sets its own ``max_examples``.
+
+The fuzz tests (``tests/test_fuzz_*.py``) report every generated case to the session
+fixture ``fuzz_check``; the terminal summary prints how many ran and how long they took.
+"""
+from __future__ import annotations
+
+import os
+import time
+from collections import Counter
+
+import pytest
+from hypothesis import HealthCheck, settings
+
+settings.register_profile(
+    "ci",
+    derandomize=True,
+    deadline=None,
+    database=None,
+    print_blob=True,
+    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
+)
+settings.load_profile(os.environ.get("FABPLACE_HYPOTHESIS_PROFILE", "ci"))
+
+
+class FuzzCheck:
+    """Run a loader on one fuzzed input and check the outcome is clean.
+
+    Clean means: the loader returns an object, or raises an exception of one of the
+    ``allowed`` types (fabplace's FormatError / ImageError / DatasetError / FabplaceError,
+    all ValueErrors) whose message is one line and names the input. Anything else (an
+    AttributeError, a cv2.error, a NotImplementedError from zipfile...) fails the test.
+    """
+
+    def __init__(self):
+        self.cases = Counter()
+        self.seconds = Counter()  # wall time inside the loaders
+        self.cpu = Counter()  # CPU time of the whole test call (generation included)
+
+    def __call__(self, loader, path, *args, names=None, allowed=None, **kwargs):
+        """Return ``loader(path, *args, **kwargs)``, or None when it raised a clean error.
+
+        Parameters
+        ----------
+        names : sequence of str, optional
+            Strings of which one must appear in the error message (default: the path or
+            the file name).
+        allowed : tuple of exception types, optional
+            Default: ``fabplace.exceptions.FabplaceError``.
+        """
+        from fabplace.exceptions import FabplaceError
+
+        test = os.environ.get("PYTEST_CURRENT_TEST", "?").split(" ")[0]
+        self.cases[test] += 1
+        t0 = time.perf_counter()
+        try:
+            return loader(path, *args, **kwargs)
+        except (allowed or FabplaceError) as exc:
+            msg = str(exc)
+            wanted = names or [os.fspath(path), os.path.basename(os.fspath(path))]
+            assert any(str(n) in msg for n in wanted), \
+                f"error does not name the input {path}: {type(exc).__name__}: {msg}"
+            assert "\n" not in msg.strip(), f"error is not one line: {msg!r}"
+            assert len(msg) < 2000, f"error message is {len(msg)} characters long"
+            return None
+        finally:
+            self.seconds[test] += time.perf_counter() - t0
+
+
+_FUZZ = FuzzCheck()
+_SESSION_START = time.perf_counter()
+
+
+@pytest.fixture(scope="session")
+def fuzz_check() -> FuzzCheck:
+    """The session's :class:`FuzzCheck` (session scope: hypothesis re-runs test bodies)."""
+    return _FUZZ
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    t0 = time.process_time()
+    yield
+    # CPU seconds (not wall): comparable across runs on a shared, loaded machine
+    _FUZZ.cpu[item.nodeid] += time.process_time() - t0
+
+
+def pytest_terminal_summary(terminalreporter):
+    total = sum(_FUZZ.cases.values())
+    if not total:
+        return
+    elapsed = time.perf_counter() - _SESSION_START
+    cpu = sum(_FUZZ.cpu[t] for t in _FUZZ.cases)
+    terminalreporter.write_sep("-", "fuzz cases")
+    terminalreporter.write_line("  cases   CPU s  loader wall s  test")
+    for test, n in sorted(_FUZZ.cases.items()):
+        terminalreporter.write_line(
+            f"{n:7d} {_FUZZ.cpu[test]:7.1f} {_FUZZ.seconds[test]:14.1f}  {test}")
+    terminalreporter.write_line(
+        f"fuzz: {total} generated cases in {len(_FUZZ.cases)} tests, {cpu:.1f} CPU s in the "
+        f"test calls; session wall time {elapsed:.1f} s, session CPU {time.process_time():.1f} s")
