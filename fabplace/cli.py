@@ -405,6 +405,9 @@ def cmd_run(args) -> int:
 
     cfg = _config(args)
     if _is_matrix_file(getattr(args, "observations", None)):
+        if getattr(args, "checkpoint_every", None) or getattr(args, "resume", False):
+            raise SystemExit("fabplace run: --checkpoint-every and --resume are for image folders; a run over "
+                             "observation matrices (--observations FILE) is one batch comparison")
         return _cmd_run_matrices(args, cfg)
     for flag in ("train_observations", "map_observations", "tree", "adapt"):
         if getattr(args, flag, None):
@@ -850,7 +853,7 @@ def build_parser() -> argparse.ArgumentParser:
                    "openFABMAP's ChowLiuTree .yml) for --observations")
     p.add_argument("--adapt", action="store_true",
                    help="with --map-observations: learn the Chow-Liu tree from the map rows (never the queries)")
-    p.add_argument("--checkpoint-every", type=int, default=0, metavar="N",
+    p.add_argument("--checkpoint-every", type=_NONNEG_INT, default=0, metavar="N",
                    help="images: save the run so far to OUT/checkpoint.npz every N frames (atomically), so "
                         "that --resume can continue it after a crash or kill (default 0: no checkpoints)")
     p.add_argument("--resume", action="store_true",

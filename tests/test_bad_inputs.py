@@ -183,6 +183,19 @@ for _label, _maker in [
     case(f"observations-{_label}", "")(
         lambda t, m=_maker: (m(t / "z.npy"), ["run", "--observations", str(t / "z.npy"), "--train-observations",
                                               str(t / "z.npy"), "--out", str(t / "o")])[1])
+case("observations-checkpoint", "--checkpoint-every")(
+    lambda t: (np.save(t / "z.npy", np.eye(4, dtype=np.uint8)), ["run", "--observations", str(t / "z.npy"),
+                                                                 "--checkpoint-every", "5", "--out", str(t / "o")])[1])
+case("run-checkpoint-negative", "--checkpoint-every")(
+    lambda t: ["run", str(IMAGES), "--checkpoint-every", "-2", "--out", str(t / "o")])
+case("run-resume-without-checkpoint", "checkpoint")(
+    lambda t: ["run", str(IMAGES), "--resume", "--out", str(t / "o")])
+case("run-on-bad-image-choice", "--on-bad-image")(
+    lambda t: ["run", str(IMAGES), "--on-bad-image", "ignore", "--out", str(t / "o")])
+case("run-max-side-negative", "--max-side")(lambda t: ["run", str(IMAGES), "--max-side", "-1", "--out", str(t / "o")])
+case("evaluate-bad-frame-error", "x_bad.png")(
+    lambda t: ["evaluate", str((_dataset(t / "ds", SEQ, images=4, gt="query,match\n"),
+                                _write(t / "ds" / "images" / "x_bad.png", b"garbage"))[0]), "--out", str(t / "o")])
 case("observations-no-tree", "--tree")(
     lambda t: (np.save(t / "z.npy", np.eye(4, dtype=np.uint8)), ["run", "--observations", str(t / "z.npy"),
                                                                  "--out", str(t / "o")])[1])

@@ -263,8 +263,10 @@ def test_resume_refuses_another_run(images, tmp_path, monkeypatch, capsys):
         assert __import__("re").search(message, err), err
     with pytest.raises(SystemExit, match="no checkpoint"):
         main(["run", str(images), "--out", str(tmp_path / "empty"), "--resume", *RUN_ARGS])
-    with pytest.raises(SystemExit, match="checkpoint-every must be >= 0"):
+    with pytest.raises(SystemExit) as exc:  # argparse's usage error, exit 2
         main(["run", str(images), "--out", str(tmp_path / "neg"), "--checkpoint-every", "-1", *RUN_ARGS])
+    assert exc.value.code == 2
+    assert "--checkpoint-every: must be >= 0, got -1" in capsys.readouterr().err
 
 
 def test_sigkill_at_random_moments_then_resume(images, reference, tmp_path):

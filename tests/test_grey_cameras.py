@@ -105,3 +105,15 @@ def test_folder_mixing_grey_and_colour_runs(tmp_path):
     rows = list(csv.DictReader((out / "detections.csv").open()))
     assert [r["image"] for r in rows] == [p.name for p in src]
     assert all(r["status"] == "ok" for r in rows)
+
+
+def test_compact_descriptors_take_grey_frames_as_neutral_rgb():
+    """`fabplace compact --descriptor colour` on a grey camera: the same rule as the encoder."""
+    import numpy as np
+
+    from fabplace.evaluation.compact_eval import compute_descriptors
+
+    grey = np.random.default_rng(0).integers(0, 256, (48, 64), dtype=np.uint8)
+    rows = compute_descriptors([grey, np.dstack([grey] * 3)], "colour")
+    assert rows.shape == (2, 24)
+    np.testing.assert_array_equal(rows[0], rows[1])

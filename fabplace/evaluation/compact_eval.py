@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from ..compact import CompactMap, build_compact_map
+from ..encoder import descriptor_input
 from ..hierarchical import HierarchicalLocalizer, brute_force_localize
 from ..images import read_image
 from ..progress import progress_bar
@@ -124,7 +125,8 @@ def compute_descriptors(images, name: str, *, size=None, progress: bool = False,
         img = read_image(im) if not isinstance(im, np.ndarray) else im
         if size is not None:
             img = cv2.resize(img, tuple(int(s) for s in size), interpolation=cv2.INTER_AREA)
-        rows.append(np.asarray(desc.compute(img), dtype=np.float64).ravel())
+        # a grey camera's frame reaches a colour descriptor as neutral RGB, as in the encoder
+        rows.append(np.asarray(desc.compute(descriptor_input(desc, img)), dtype=np.float64).ravel())
     if not rows:
         return np.zeros((0, 0))
     return np.stack(rows)
