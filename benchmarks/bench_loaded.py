@@ -1,7 +1,10 @@
 """Main stages on a loaded machine: fabplace's thread policy against single-threaded runs.
 
     python benchmarks/bench_loaded.py [--json benchmarks/results/loaded.json] [--rounds 2]
-                                      [--repeats 3] [--load N] [--modes loaded,idle] [--cli]
+                                      [--repeats 2] [--load N] [--modes loaded,idle] [--cli]
+
+About 6 minutes on 2 cores with nothing else running (12 worker processes of ~30 s); longer
+when other users load the machine.
 
 Each measurement runs in a fresh subprocess (thread pools are sized when the libraries
 load, so the environment must be set before Python starts) with one of three
@@ -17,10 +20,10 @@ Stages (real data from ../shared/data, prepared once, untimed, into --cache):
 
 - ``vocab``: ``Vocabulary(100).fit`` on the SIFT descriptors of lip6-outdoor frames 0:15
   (MiniBatchKMeans: k-means++ seeding = BLAS, mini-batch steps = OpenMP);
-- ``encode``: ``encode_many`` of 15 corridor frames with the shipped models (OpenCV SIFT,
+- ``encode``: ``encode_many`` of 10 corridor frames with the shipped models (OpenCV SIFT,
   exact quantisation = BLAS, colour and edge descriptors);
 - ``tree``: ``ChowLiuTree().fit`` on the shipped training observations (460 x 1916 bits);
-- ``compare``: ``evaluate_dataset`` on corridor (all 111 map frames, the first 40 queries)
+- ``compare``: ``evaluate_dataset`` on corridor (all 111 map frames, the first 20 queries)
   with precomputed observations (FAB-MAP likelihoods, thumbnail rescoring, geometric
   verification, metrics): ``fabplace evaluate`` minus encoding.
 
@@ -55,7 +58,7 @@ DATA = ROOT.parent / "shared" / "data"
 LIP6 = DATA / "lip6-outdoor"
 CORRIDOR = DATA / "corridor"
 STAGES = ("vocab", "encode", "tree", "compare")
-N_LIP6, N_WORDS, N_ENCODE, N_QUERIES = 15, 100, 15, 40
+N_LIP6, N_WORDS, N_ENCODE, N_QUERIES = 15, 100, 10, 20
 THREAD_VARS = ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "GOTO_NUM_THREADS", "MKL_NUM_THREADS",
                "BLIS_NUM_THREADS", "VECLIB_MAXIMUM_THREADS", "NUMBA_NUM_THREADS",
                "FABPLACE_NUM_THREADS", "OMP_WAIT_POLICY")
@@ -107,8 +110,8 @@ def prepare(cache: Path) -> None:
 def _features(z, side):
     from fabplace.features import Features
 
-    off = z[f"{side}_offsets"]
-    return [Features(z[f"{side}_kp"][a:b], z[f"{side}_desc"][a:b]) for a, b in zip(off[:-1], off[1:])]
+    off, kp, desc = z[f"{side}_offsets"], z[f"{side}_kp"], z[f"{side}_desc"]  # each read once
+    return [Features(kp[a:b], desc[a:b]) for a, b in zip(off[:-1], off[1:])]
 
 
 # ----------------------------------------------------------------------------- worker
@@ -218,7 +221,7 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json")
     ap.add_argument("--rounds", type=int, default=2)
-    ap.add_argument("--repeats", type=int, default=3)
+    ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--load", type=int, default=None, help="busy processes in mode loaded (default: CPUs)")
     ap.add_argument("--modes", default="loaded,idle")
     ap.add_argument("--cli", action="store_true", help="also time the two CLI commands under load")

@@ -8,10 +8,11 @@ that is the fastest choice. On a machine whose cores are busy with other work it
 slowest: every BLAS call and every OpenMP region is split into one piece per core, the
 call returns only when the last piece is done, and the helper threads busy-wait for work
 between calls. A helper that loses its core to another process stalls the whole call for
-a scheduler time slice, thousands of times per stage. Measured on 2 cores with 2 busy
-processes (benchmarks/bench_loaded.py): scikit-learn's k-means++ seeding (thousands of
-small BLAS products) took 5x the wall time and 8x the CPU time with 2 BLAS threads than
-with 1; its mini-batch steps (OpenMP) 9x the wall time; exact quantisation 1.8x.
+a scheduler time slice, thousands of times per stage. Measured in one process on 2 cores
+with 2 busy processes, 2 threads against 1: scikit-learn's k-means++ seeding (thousands of
+small BLAS products) took 5x the wall time and 8x the CPU time; its mini-batch steps
+(OpenMP) 9x the wall time; exact quantisation 1.8x. ``fabplace vocab`` was 3-4x slower
+than with ``OMP_NUM_THREADS=1`` (benchmarks/bench_loaded.py, results/loaded.json).
 
 :func:`limit_threads` is the one switch. The hot stages (vocabulary fitting and
 quantisation of many images, encoding, the Chow-Liu tree, dataset evaluation) and the
@@ -34,17 +35,21 @@ If ``FABPLACE_NUM_THREADS`` is unset and the user set any of :data:`USER_THREAD_
 managing threads: ``auto`` then means ``off``.
 
 OpenCV's pool is left alone: fabplace never calls OpenCV from inside another parallel
-region, and OpenCV's idle workers sleep instead of spinning (SIFT extraction on 2 loaded
-cores took the same time with ``cv2.setNumThreads(1)`` as with 2 threads).
+region, and on 2 loaded cores SIFT extraction (7.0 s against 7.3 s) and geometric
+verification (6.7 s against 6.0 s) took the same time with 2 OpenCV threads as with
+``cv2.setNumThreads(1)``.
 
 Thread limits are process-wide (that is how BLAS and OpenMP work): run fabplace stages
 from one thread at a time when they are limited.
 
-Results do not depend on the thread count: BLAS computes each output element the same
-way whatever the count, and fabplace's numba kernels write independent outputs. The one
-exception is the last bits of scikit-learn's OpenMP inertia sums
-(``Vocabulary.inertia_`` of a ``minibatch`` vocabulary); its words are the same (tested in
-``tests/test_threads.py``).
+Results do not depend on the thread count: OpenBLAS splits a matrix product by blocks of
+the output, and fabplace's numba kernels write independent outputs, so words, labels,
+observation bits and trees are bit-identical with 1 thread and with all of them
+(``tests/test_threads.py``). The one difference is in the last bits of scikit-learn's
+OpenMP inertia sums (``Vocabulary.inertia_`` of a ``minibatch`` vocabulary). Those sums
+also drive ``MiniBatchKMeans``'s early stopping, so near a tie its words could in principle
+differ between thread counts, as they already could between machines with different
+numbers of cores; ``FABPLACE_NUM_THREADS=1`` makes them independent of the machine's load.
 """
 from __future__ import annotations
 
@@ -259,20 +264,21 @@ def _pools():
     return out
 
 
-def _resolve(n) -> int | None:
+def _resolve(n) -> tuple[int | None, bool]:
+    """(thread count or None for "leave alone", True when it came from the auto policy)."""
     if n is not None and n != "auto":
         if isinstance(n, bool) or not isinstance(n, int) or n < 1:
             raise ValueError(f"n_threads must be an integer >= 1, 'auto' or None; got {n!r}")
-        return int(n)
+        return int(n), False
     outer = _explicit.get()
     if outer is not None:  # inside an explicit limit: keep its count
-        return outer
+        return outer, False
     setting = thread_setting()
     if setting == "off":
-        return None
+        return None, False
     if isinstance(setting, int):
-        return setting
-    return auto_threads()
+        return setting, False
+    return auto_threads(), True
 
 
 @contextlib.contextmanager
@@ -296,19 +302,23 @@ def limit_threads(n_threads: int | str | None = None) -> Iterator[int | None]:
     Only pools already loaded are limited: enter the context after importing the modules
     whose pools the block uses (numba kernels, ``sklearn.cluster``). Pools are never raised
     above the count they had before the outermost ``limit_threads``, and are restored on
-    exit. Nested calls re-decide (``auto``) or keep the explicit count of the enclosing
-    call. Libraries keep their own settings inside: scikit-learn still limits BLAS to 1
+    exit; under ``auto`` with every CPU free they are not even looked at. Nested calls
+    re-decide (``auto``) or keep the explicit count of the enclosing call. Libraries keep their own settings inside: scikit-learn still limits BLAS to 1
     thread inside its OpenMP loops.
     """
     global _depth
-    n = _resolve(n_threads)
+    n, auto = _resolve(n_threads)
+    with _state_lock:
+        # every CPU free and no enclosing limit to undo: the pools keep their own counts, and
+        # the stage skips the library scan (~5 ms; tiny stages run in a few ms)
+        skip = auto and n is not None and n >= available_cpus() and not _baseline
     explicit_token = _explicit.set(int(n_threads) if isinstance(n_threads, int) else _explicit.get())
     changed: list[tuple[object, int]] = []
     applied_token = _applied.set(n if n is not None else _applied.get())
     with _state_lock:
         _depth += 1
     try:
-        if n is not None:
+        if n is not None and not skip:
             for key, get, set_ in _pools():
                 try:
                     now = int(get())

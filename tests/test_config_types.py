@@ -176,3 +176,22 @@ def test_image_max_side_default_matches_the_reader():
     assert resolve_config(["image.max_side=0"])["image"]["max_side"] == 0
     with pytest.raises(ConfigError, match="image.max_side must be an integer >= 0"):
         resolve_config(["image.max_side=-5"])
+
+
+def test_evaluate_dataset_checks_a_library_config_before_work(tmp_path, monkeypatch):
+    from importlib import resources
+    from pathlib import Path
+
+    from fabplace.datasets import load_dataset
+    from fabplace.encoder import ObservationEncoder
+    from fabplace.evaluation.run import evaluate_dataset
+    from fabplace.training import load_models
+
+    def boom(*a, **k):
+        raise AssertionError("encoding started with an invalid configuration")
+
+    monkeypatch.setattr(ObservationEncoder, "encode_batch", boom)
+    demo = load_dataset(Path(str(resources.files("fabplace") / "data" / "demo")))
+    bad = {**DEFAULT_CONFIG, "loop_closure": {**DEFAULT_CONFIG["loop_closure"], "motion_model": "maybe"}}
+    with pytest.raises(ConfigError, match="loop_closure.motion_model must be a boolean"):
+        evaluate_dataset(demo, load_models(), bad, tmp_path / "o")

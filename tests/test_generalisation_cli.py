@@ -173,15 +173,15 @@ def test_corridor_tolerance_is_monotone(corridor_run, tmp_path):
     assert m2["n_positives"] >= m0["n_positives"]
 
 
-def test_negative_sequence_length_exits_cleanly(tmp_path):
+def test_negative_sequence_length_exits_cleanly(tmp_path, capsys):
     for argv in (["evaluate", str(tmp_path), "--out", str(tmp_path / "o"), "--sequence", "-1", "-q"],
                  ["run", "--observations", str(tmp_path / "x.npy"), "--tree", str(tmp_path / "t.npz"),
                   "--out", str(tmp_path / "o"), "--sequence", "-1", "-q"]):
-        with pytest.raises(SystemExit) as exc:
+        with pytest.raises(SystemExit) as exc:  # argparse's usage error
             main(argv)
-        msg = exc.value.code
-        assert isinstance(msg, str) and "--sequence" in msg and ">= 0" in msg
-        assert "\n" not in msg
+        assert exc.value.code == 2
+        err = capsys.readouterr().err
+        assert "--sequence: must be >= 0, got -1" in err and "Traceback" not in err
 
 
 # ----------------------------------------------------------------------------- --adapt

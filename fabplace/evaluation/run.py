@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from ..config import validate_config
 from ..datasets import Dataset
 from ..encoder import BAD_IMAGE_POLICIES, EncodedImages, descriptor_input
 from ..geometry import verify_pair
@@ -245,6 +246,9 @@ def evaluate_dataset(
 
     if on_bad_image not in BAD_IMAGE_POLICIES:
         raise ValueError(f"on_bad_image must be one of {BAD_IMAGE_POLICIES}, got {on_bad_image!r}")
+    # library callers pass plain dicts: the same typed checks as --set (a string 'off' is
+    # not a true boolean here either)
+    config = validate_config(config)
     max_side = image_max_side(config, models.encoder.max_side)
     encoder = models.encoder
     if check_max_side(encoder.max_side) != max_side:
