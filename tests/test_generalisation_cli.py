@@ -195,14 +195,19 @@ def test_adapt_fits_on_the_reference_run_only(tmp_path, monkeypatch, corridor_ru
     from fabplace.training import load_models
 
     read = []
-    original_read = fabplace.images.read_image
 
-    def recording_read(p):
-        read.append(Path(p).resolve())
-        return original_read(p)
+    def recording(original):
+        def reader(p, *a, **kw):
+            read.append(Path(p).resolve())
+            return original(p, *a, **kw)
+        return reader
 
-    for mod in (fabplace.images, fabplace.training, fabplace.encoder):
-        monkeypatch.setattr(mod, "read_image", recording_read)
+    # every image reader a module uses (read_image_info: the encoder's bounded-resolution read)
+    for name in ("read_image", "read_image_info"):
+        original = getattr(fabplace.images, name)
+        for mod in (fabplace.images, fabplace.training, fabplace.encoder):
+            if hasattr(mod, name):
+                monkeypatch.setattr(mod, name, recording(original))
 
     group_fits = []
     original_fit_groups = ObservationEncoder.fit_groups
