@@ -89,9 +89,10 @@ USER_THREAD_VARS = (
     "VECLIB_MAXIMUM_THREADS",
     "NUMBA_NUM_THREADS",
 )
-#: Seconds an ``auto`` decision is reused before the idle CPUs are sampled again (stages
-#: called in a loop would otherwise pay the 50 ms sample every time).
-AUTO_TTL = 2.0
+#: Seconds an ``auto`` decision is reused before the idle CPUs are sampled again: short
+#: stages called in a loop would otherwise pay the 50 ms sample every time (a 0.25 s
+#: Chow-Liu fit took 10% longer with a 2 s reuse); load changes over minutes.
+AUTO_TTL = 10.0
 # Length of the /proc/stat sample: 5 clock ticks (USER_HZ = 100) per CPU, enough to tell
 # a busy core from an idle one, short next to any stage worth limiting.
 _SAMPLE_SECONDS = 0.05
