@@ -23,8 +23,9 @@ touches a pool the user configured. Importing fabplace changes nothing.
 Policy, from the environment variable ``FABPLACE_NUM_THREADS``:
 
 - unset or ``auto``: at the start of a stage, count the CPUs that are idle now
-  (:func:`idle_cpus`, a 50 ms sample of ``/proc/stat``; the 1-minute load average where
-  there is no ``/proc``) and give the pools that many threads, at least 1. An idle
+  (:func:`idle_cpus`: a 50 ms sample of ``/proc/stat`` over the CPUs this process may run
+  on; the 1-minute load average where there is no ``/proc``) and give the pools that many
+  threads, at least 1. An idle
   machine keeps every thread; a loaded one runs single-threaded, with no helper threads
   to stall or spin. The sample is reused for :data:`AUTO_TTL` seconds.
 - an integer ``N >= 1``: at most ``N`` threads in every stage.
@@ -98,6 +99,7 @@ AUTO_TTL = 10.0
 _SAMPLE_SECONDS = 0.05
 # A core counts as free when at least this much of it was idle during the sample.
 _FREE_FRACTION = 0.5
+_PROC_STAT = "/proc/stat"
 
 _state_lock = threading.Lock()
 _auto_cache: tuple[float, int] | None = None  # (monotonic time, threads)
@@ -163,21 +165,44 @@ def available_cpus() -> int:
     return max(1, n)
 
 
-def _proc_stat() -> tuple[int, int] | None:
-    """(total, idle) clock ticks of all CPUs since boot from ``/proc/stat``, or None."""
+def _affinity() -> set[int] | None:
     try:
-        with open("/proc/stat") as f:
-            fields = f.readline().split()
+        return set(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return None
+
+
+def _proc_stat(cpus: set[int] | None) -> tuple[int, int, int] | None:
+    """(total, idle, n_cpus) clock ticks since boot of the CPUs ``cpus`` (None: all).
+
+    From the per-CPU lines of ``/proc/stat``, so a process pinned to some CPUs (taskset, a
+    container's cpuset) sees only the load on its own CPUs; None without ``/proc/stat``.
+    """
+    try:
+        with open(_PROC_STAT) as f:
+            lines = f.read().splitlines()
     except OSError:
         return None
-    if not fields or fields[0] != "cpu" or len(fields) < 5:
-        return None
-    ticks = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
-    return sum(ticks), ticks[3] + (ticks[4] if len(ticks) > 4 else 0)
+    total = idle = n = 0
+    for line in lines:
+        fields = line.split()
+        if not fields or not fields[0].startswith("cpu") or fields[0] == "cpu":
+            continue
+        try:
+            index = int(fields[0][3:])
+            ticks = [int(v) for v in fields[1:9]]  # user nice system idle iowait irq softirq steal
+        except ValueError:
+            continue
+        if len(ticks) < 4 or (cpus is not None and index not in cpus):
+            continue
+        total += sum(ticks)
+        idle += ticks[3] + (ticks[4] if len(ticks) > 4 else 0)
+        n += 1
+    return (total, idle, n) if n else None
 
 
 def idle_cpus(interval: float = _SAMPLE_SECONDS) -> float | None:
-    """How many CPUs are idle right now.
+    """How many of this process's CPUs are idle right now.
 
     Parameters
     ----------
@@ -187,8 +212,8 @@ def idle_cpus(interval: float = _SAMPLE_SECONDS) -> float | None:
     Returns
     -------
     float or None
-        Idle CPUs (0 .. :func:`available_cpus`), machine-wide. From the 1-minute load
-        average where ``/proc/stat`` is missing; None when neither exists.
+        Idle CPUs among those the process may run on (0 .. :func:`available_cpus`). From the
+        1-minute load average where ``/proc/stat`` is missing; None when neither exists.
 
     Notes
     -----
@@ -196,14 +221,14 @@ def idle_cpus(interval: float = _SAMPLE_SECONDS) -> float | None:
     its own running threads count as load.
     """
     n_cpu = available_cpus()
-    first = _proc_stat()
+    cpus = _affinity()
+    first = _proc_stat(cpus)
     if first is not None:
         time.sleep(interval)
-        second = _proc_stat()
-        if second is not None and second[0] > first[0]:
+        second = _proc_stat(cpus)
+        if second is not None and second[2] == first[2] and second[0] > first[0]:
             idle_fraction = (second[1] - first[1]) / (second[0] - first[0])
-            n_host = os.cpu_count() or n_cpu  # /proc/stat counts every CPU of the host
-            return max(0.0, min(float(n_cpu), idle_fraction * n_host))
+            return max(0.0, min(float(n_cpu), idle_fraction * first[2]))
     try:
         return max(0.0, float(n_cpu) - os.getloadavg()[0])
     except (AttributeError, OSError):
@@ -295,8 +320,8 @@ def limit_threads(n_threads: int | str | None = None) -> Iterator[int | None]:
     Yields
     ------
     int or None
-        The count applied; None when the pools are left alone (policy ``off``, the load
-        cannot be measured, or no pool is loaded).
+        The count applied; None when the pools are left alone (policy ``off``, or the load
+        cannot be measured).
 
     Notes
     -----
@@ -304,8 +329,10 @@ def limit_threads(n_threads: int | str | None = None) -> Iterator[int | None]:
     whose pools the block uses (numba kernels, ``sklearn.cluster``). Pools are never raised
     above the count they had before the outermost ``limit_threads``, and are restored on
     exit; under ``auto`` with every CPU free they are not even looked at. Nested calls
-    re-decide (``auto``) or keep the explicit count of the enclosing call. Libraries keep their own settings inside: scikit-learn still limits BLAS to 1
-    thread inside its OpenMP loops.
+    re-decide (``auto``) or keep the explicit count of the enclosing call. Libraries keep
+    their own settings inside: scikit-learn still limits BLAS to 1 thread inside its OpenMP
+    loops. A library whose thread count cannot be read or set is left as it is (logged at
+    debug level): limiting threads never stops a stage.
     """
     global _depth
     n, auto = _resolve(n_threads)
@@ -320,17 +347,22 @@ def limit_threads(n_threads: int | str | None = None) -> Iterator[int | None]:
         _depth += 1
     try:
         if n is not None and not skip:
-            for key, get, set_ in _pools():
+            try:
+                pools = _pools()
+            except Exception as exc:  # noqa: BLE001 - threadpoolctl failing must not stop the stage
+                logger.debug("thread pools not inspected: %s", exc)
+                pools = []
+            for key, get, set_ in pools:
                 try:
                     now = int(get())
-                except Exception:  # noqa: BLE001 - a library that cannot report is left alone
-                    continue
-                with _state_lock:
-                    base = _baseline.setdefault(key, now)
-                target = max(1, min(base, n))
-                if target != now:
-                    set_(target)
-                    changed.append((set_, now))
+                    with _state_lock:
+                        base = _baseline.setdefault(key, now)
+                    target = max(1, min(base, n))
+                    if target != now:
+                        set_(target)
+                        changed.append((set_, now))
+                except Exception as exc:  # noqa: BLE001 - this pool is left as it is
+                    logger.debug("thread pool %s not limited: %s", key, exc)
         yield n
     finally:
         for set_, before in reversed(changed):

@@ -172,6 +172,35 @@ def test_restored_after_an_exception():
     assert pool_threads() == before
 
 
+def test_idle_cpus_counts_only_this_process_cpus(monkeypatch, tmp_path):
+    """Pinned to CPUs 0-1 of 4: CPU 0 busy, 1-3 idle -> 1 idle CPU (not 3, nor 2 of 2)."""
+    stat = tmp_path / "stat"
+    ticks = [0]
+
+    def write():
+        t = ticks[0]
+        lines = ["cpu  1 1 1 1 1 1 1 1 0 0", f"cpu0 {100 + t} 0 0 100 0 0 0 0 0 0"]
+        lines += [f"cpu{i} 100 0 0 {100 + t} 0 0 0 0 0 0" for i in (1, 2, 3)]
+        stat.write_text("\n".join(lines + ["intr 1 2 3", "ctxt 5"]) + "\n")
+
+    class FakeTime:  # each 50 ms sample: CPU 0 runs 5 ticks, CPUs 1-3 are idle 5 ticks
+        monotonic = staticmethod(threads.time.monotonic)
+
+        @staticmethod
+        def sleep(_):
+            ticks[0] += 5
+            write()
+
+    write()
+    monkeypatch.setattr(threads, "_PROC_STAT", str(stat))
+    monkeypatch.setattr(threads, "time", FakeTime)
+    monkeypatch.setattr(threads.os, "sched_getaffinity", lambda pid: {0, 1})
+    monkeypatch.setattr(threads.os, "getloadavg", lambda: (0.0, 0.0, 0.0))  # must not be used
+    assert threads.available_cpus() <= 2
+    assert threads.idle_cpus() == pytest.approx(min(1.0, threads.available_cpus()))
+    assert threads.auto_threads() == 1
+
+
 def test_idle_cpus_is_a_plausible_count():
     idle = threads.idle_cpus(0.02)
     assert idle is None or 0.0 <= idle <= threads.available_cpus()
