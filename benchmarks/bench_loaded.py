@@ -36,7 +36,8 @@ environment, the order of environments alternating between rounds. Ratios are ta
 one mode (same load). Targets: loaded ``default / single <= 1.2``; idle ``default / before``
 about 1.
 
-``--cli`` also times the two commands of the original report once per environment under load:
+``--cli`` also times the two commands of the original report under load, ``--rounds`` times per
+environment in alternating order (median; ``--cli-only`` skips the library stages):
 ``fabplace vocab lip6-outdoor --frames 0:60 --n-words 500`` and ``fabplace evaluate corridor``.
 """
 import argparse
@@ -217,6 +218,16 @@ def summarise(per_env):
     return table
 
 
+def summarise_cli(cli_runs):
+    """{env: [{command: s}]} -> {env: {command: median s}, "runs": ..., "default_over_single": ...}."""
+    out = {env: {cmd: statistics.median(r[cmd] for r in runs) for cmd in runs[0]}
+           for env, runs in cli_runs.items() if runs}
+    if "default" in out and "single" in out:
+        out["default_over_single"] = {cmd: out["default"][cmd] / out["single"][cmd] for cmd in out["default"]}
+    out["runs"] = cli_runs
+    return out
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json")
@@ -224,7 +235,9 @@ def main():
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--load", type=int, default=None, help="busy processes in mode loaded (default: CPUs)")
     ap.add_argument("--modes", default="loaded,idle")
-    ap.add_argument("--cli", action="store_true", help="also time the two CLI commands under load")
+    ap.add_argument("--cli", action="store_true", help="also time the two CLI commands under load "
+                    "(--rounds times each, median)")
+    ap.add_argument("--cli-only", action="store_true", help="with --cli: skip the library stages")
     ap.add_argument("--cache", default=os.path.join(tempfile.gettempdir(), "fabplace_bench_loaded"))
     ap.add_argument("--timeout", type=float, default=900.0, help="seconds per worker")
     ap.add_argument("--worker", help=argparse.SUPPRESS)
@@ -249,19 +262,23 @@ def main():
         try:
             time.sleep(0.5 if procs else 0.0)
             idle = idle_cpus(0.5)
-            for r in range(args.rounds):
+            for r in range(0 if args.cli_only else args.rounds):
                 for env in (envs if r % 2 == 0 else envs[::-1]):
                     per_env[env].append(run_worker(env, cache, args.repeats, args.timeout))
                     print(f"{mode} round {r} {env}: " + ", ".join(
                         f"{s} {v['s']:.2f}s" for s, v in per_env[env][-1]["stages"].items()), flush=True)
             cli = {}
             if args.cli and mode == "loaded":
-                for env in envs:
-                    cli[env] = run_cli(env, args.timeout)
-                    print(f"{mode} cli {env}: {cli[env]}", flush=True)
+                cli_runs = {e: [] for e in envs}
+                for r in range(args.rounds):  # alternating order, as the stages
+                    for env in (envs if r % 2 == 0 else envs[::-1]):
+                        cli_runs[env].append(run_cli(env, args.timeout))
+                        print(f"{mode} cli round {r} {env}: {cli_runs[env][-1]}", flush=True)
+                cli = summarise_cli(cli_runs)
         finally:
             stop_load(procs)
-        result["modes"][mode] = {"idle_cpus_at_start": idle, "stages": summarise(per_env), "cli": cli,
+        result["modes"][mode] = {"idle_cpus_at_start": idle,
+                                 "stages": summarise(per_env) if not args.cli_only else {}, "cli": cli,
                                  "runs": per_env}
     result["meta"]["seconds"] = time.perf_counter() - t_start
     print(f"\n{'mode':7s} {'stage':8s} {'default':>8s} {'single':>8s} {'before':>8s}  default/single  "
@@ -272,7 +289,8 @@ def main():
                   f"{row['default_over_single']:14.2f}  {row['before_over_single']:13.2f}  "
                   f"{row['default_over_before']:14.2f}")
         for env, c in m["cli"].items():
-            print(f"{mode:7s} {env:8s} " + ", ".join(f"{k} {v:.1f}s" for k, v in c.items()))
+            if env != "runs":
+                print(f"{mode:7s} {env:8s} " + ", ".join(f"{k} {v:.2f}" for k, v in c.items()))
     if args.json:
         with open(args.json, "w") as fh:
             json.dump(result, fh, indent=1)

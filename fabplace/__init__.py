@@ -30,6 +30,8 @@ _EXPORTS = {
     "FabMapLUT": "fabmap_fast",
     "FabMapFBO": "fabmap_fast",
     "load_map": "maps",
+    "make_map": "maps",
+    "PlaceMap": "place_map",
     "DescriptorBinarizer": "binarize",
     "DescriptorGroup": "encoder",
     "make_descriptor": "descriptors",

@@ -88,8 +88,9 @@ class BatchResult:
     ----------
     log_likelihood : ndarray of float64, shape (n_query, n_places + 1)
         Column 0 = new place, column j + 1 = place j; NaN where the place did not exist yet.
-        For FAB-MAP 2.0 these are index scores (the log-likelihood minus a per-query
-        constant), as in openFABMAP.
+        As ``compare`` gives them: log-likelihoods up to the variant's per-query constant
+        (0 for FAB-MAP 1.0; for FAB-MAP 2.0 the index scores, as in openFABMAP; see
+        :mod:`fabplace.place_map`).
     posterior : ndarray of float64, same shape
         Smoothed posterior over the hypotheses that existed; 0 elsewhere (openFABMAP's
         convention).
@@ -118,8 +119,9 @@ def compare_sequence(fabmap, Z, *, window: int = 0, progress: bool = False) -> B
 
     Parameters
     ----------
-    fabmap : FabMap or FabMap2 (or a subclass), empty
-        Its ``compare`` gives the scores and ``smoothing`` the posterior's smoothing.
+    fabmap : PlaceMap, empty
+        Any variant (FabMap, FabMap2, FabMapLUT, FabMapFBO); its ``compare`` gives the scores
+        and ``smoothing`` the posterior's smoothing.
     Z : array-like of {0, 1}, shape (n, V)
         Observations in capture order.
     window : int, default=0
@@ -135,7 +137,7 @@ def compare_sequence(fabmap, Z, *, window: int = 0, progress: bool = False) -> B
     _check_empty_map(fabmap, "compare_sequence")
     if isinstance(window, bool) or not isinstance(window, (int, np.integer)) or window < 0:
         raise ValueError(f"window must be an integer >= 0, got {window!r}")
-    Z = fabmap._obs(Z)
+    Z = fabmap.check_observations(Z)
     n = Z.shape[0]
     ll = np.full((n, n + 1), np.nan)
     post = np.zeros((n, n + 1))
@@ -166,7 +168,8 @@ def compare_to_map(fabmap, Z, *, progress: bool = False) -> BatchResult:
 
     Parameters
     ----------
-    fabmap : FabMap or FabMap2 (or a subclass)
+    fabmap : PlaceMap
+        Any variant.
     Z : array-like of {0, 1}, shape (n_query, V)
     progress : bool, default=False
 
@@ -175,7 +178,7 @@ def compare_to_map(fabmap, Z, *, progress: bool = False) -> BatchResult:
     BatchResult
         Matrices of shape (n_query, n_places + 1).
     """
-    Z = fabmap._obs(Z)
+    Z = fabmap.check_observations(Z)
     n, m = Z.shape[0], fabmap.n_places
     ll = np.empty((n, m + 1))
     post = np.empty((n, m + 1))

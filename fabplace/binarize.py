@@ -24,15 +24,15 @@ from __future__ import annotations
 import logging
 import math
 import os
-from numbers import Integral
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-from sklearn.base import BaseEstimator
+from sklearn.base import BaseEstimator, TransformerMixin
 
 from .exceptions import FormatError, NotFittedError
 from .io import load_npz, save_npz
+from .validation import check_bool, check_choice, check_int
 
 logger = logging.getLogger(__name__)
 
@@ -40,6 +40,7 @@ __all__ = ["DescriptorBinarizer", "repeatability", "estimate_detector_model"]
 
 BINARIZER_KIND = "descriptor_binarizer"
 BINARIZER_VERSION = 1
+#: Binarisation modes (also :data:`fabplace.presets.BINARIZATION_MODES`).
 MODES = ("quantile_onehot", "median", "nonzero")
 # Edges closer than this fraction of a dimension's training range are one edge: float
 # noise in normalised histograms must not create bins of zero width (sklearn uses 1e-8).
@@ -115,7 +116,7 @@ def _quantile_edges(col_sorted: np.ndarray, k: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------
-class DescriptorBinarizer(BaseEstimator):
+class DescriptorBinarizer(TransformerMixin, BaseEstimator):
     """Turn continuous global descriptors into binary FAB-MAP observation bits.
 
     Parameters
@@ -196,15 +197,10 @@ class DescriptorBinarizer(BaseEstimator):
 
     # ------------------------------------------------------------------ parameters
     def _validate_params(self) -> None:
-        if not isinstance(self.mode, str) or self.mode not in MODES:
-            raise ValueError(f"mode must be one of {MODES}, got {self.mode!r}")
-        if isinstance(self.n_bins, bool) or not isinstance(self.n_bins, Integral):
-            raise TypeError(f"n_bins must be an integer, got {self.n_bins!r}")
-        if self.n_bins < 2:
-            raise ValueError(f"n_bins must be >= 2, got {self.n_bins}")
-        for name in ("max_bins_per_sqrt_n", "drop_constant"):
-            if not isinstance(getattr(self, name), (bool, np.bool_)):
-                raise TypeError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        check_choice("mode", self.mode, MODES)
+        check_int("n_bins", self.n_bins, 2)
+        check_bool("max_bins_per_sqrt_n", self.max_bins_per_sqrt_n)
+        check_bool("drop_constant", self.drop_constant)
 
     def _check_fitted(self) -> None:
         if not hasattr(self, "edges_"):

@@ -25,6 +25,7 @@ from ._kernels.mutual_info import (
 from .exceptions import FormatError, NotFittedError
 from .threads import limit_threads
 from .io import HeaderParams, float_array, int_array, load_npz, save_npz
+from .validation import check_observations
 
 logger = logging.getLogger(__name__)
 
@@ -39,76 +40,9 @@ _BLOCK_ELEMENTS = 1 << 23
 _SCATTER_VS_GEMM = 100.0
 
 
-# --------------------------------------------------------------------------------------
-# validation shared with fabplace.fabmap
-def _check_binary(X, *, name="X", allow_sparse=False, allow_1d=False, n_words=None,
-                  words_name="the tree"):
-    """Validate a binary observation matrix and coerce it once.
-
-    Parameters
-    ----------
-    X : array-like or scipy.sparse matrix, shape (n, V) (or (V,) if ``allow_1d``)
-        Values must be 0/1 (bool or any integer/float dtype holding only 0 and 1).
-    name : str
-        Name used in error messages.
-    allow_sparse : bool
-        Return sparse input as CSR with uint8 data instead of densifying it.
-    allow_1d : bool
-        Accept one observation of shape (V,) and return it as (1, V).
-    n_words : int, optional
-        Required number of columns.
-    words_name : str
-        What ``n_words`` belongs to, for the mismatch message.
-
-    Returns
-    -------
-    ndarray of uint8, C-contiguous, shape (n, V), or scipy.sparse.csr_matrix
-    """
-    if sp.issparse(X):
-        X = sp.csr_matrix(X, copy=True)
-        X.sum_duplicates()
-        if X.ndim != 2:
-            raise ValueError(f"{name} must be 2-D, got shape {X.shape}")
-        data = X.data
-        if not (np.issubdtype(data.dtype, np.number) or data.dtype == bool) or np.iscomplexobj(data):
-            raise TypeError(f"{name} has dtype {data.dtype}; expected a binary (bool/int/float) matrix")
-        if data.dtype.kind == "f" and not np.all(np.isfinite(data)):
-            raise ValueError(f"{name} contains NaN or inf; observations must be 0/1")
-        if data.size and not np.all((data == 0) | (data == 1)):
-            bad = np.unique(data[(data != 0) & (data != 1)])[:5]
-            raise ValueError(f"{name} must be binary (0/1), found values {bad.tolist()}; "
-                             "binarise it first (e.g. X > 0)")
-        X.data = data.astype(np.uint8)
-        X.eliminate_zeros()
-        if not allow_sparse:
-            X = np.ascontiguousarray(X.toarray(), dtype=np.uint8)
-    else:
-        X = np.asarray(X)
-        if X.dtype == object or X.dtype.kind not in "biuf":
-            raise TypeError(f"{name} has dtype {X.dtype}; expected a binary (bool/int/float) array")
-        if X.ndim == 1 and allow_1d:
-            X = X[None, :]
-        if X.ndim != 2:
-            expect = "(n, V) or (V,)" if allow_1d else "(n, V)"
-            raise ValueError(f"{name} must have shape {expect}, got shape {X.shape}")
-        if X.dtype == bool:
-            X = X.view(np.uint8)
-        elif X.size:
-            if X.dtype.kind == "f" and not np.all(np.isfinite(X)):
-                raise ValueError(f"{name} contains NaN or inf; observations must be 0/1")
-            if X.dtype == np.uint8:
-                ok = X.max() <= 1
-            else:
-                ok = np.all((X == 0) | (X == 1))
-            if not ok:
-                bad = np.unique(X[(X != 0) & (X != 1)])[:5]
-                raise ValueError(f"{name} must be binary (0/1), found values {bad.tolist()}; "
-                                 "binarise it first (e.g. X > 0)")
-        X = np.ascontiguousarray(X, dtype=np.uint8)
-    if n_words is not None and X.shape[1] != n_words:
-        raise ValueError(f"{name}: observation has {X.shape[1]} columns but {words_name} has "
-                         f"{n_words} words")
-    return X
+# The observation check is package-wide (fabplace.validation); this alias keeps the old
+# private name working for callers not yet moved to check_observations.
+_check_binary = check_observations
 
 
 def _count_dtype(n_samples):
@@ -210,7 +144,7 @@ def mutual_information(X) -> np.ndarray:
     Counts come from one product XᵀX (ALGORITHMS.md section 9); openFABMAP mixes raw joints with
     smoothed marginals, which can give values slightly below 0; fabplace does not.
     """
-    X = _check_binary(X, allow_sparse=True)
+    X = check_observations(X, allow_sparse=True)
     n = X.shape[0]
     if n == 0:
         raise ValueError("X has no rows; mutual information needs at least one observation")
@@ -452,7 +386,7 @@ class ChowLiuTree(BaseEstimator):
         self
         """
         self._validate_params()
-        X = _check_binary(X, allow_sparse=True)
+        X = check_observations(X, allow_sparse=True)
         n, V = X.shape
         if n < 2:
             raise ValueError(f"X has {n} row(s); a Chow-Liu tree needs at least 2 observations")
@@ -645,7 +579,7 @@ class ChowLiuTree(BaseEstimator):
             factor is 0 (only possible without smoothing).
         """
         self._check_fitted()
-        Z = _check_binary(X, allow_1d=True, n_words=self.n_words_)
+        Z = check_observations(X, allow_1d=True, n_words=self.n_words_)
         root = self.parent_ < 0
         par = np.where(root, np.arange(self.n_words_), self.parent_)
         zp = Z[:, par].astype(bool)
@@ -666,6 +600,45 @@ class ChowLiuTree(BaseEstimator):
         return {"smoothing_eps": float(self.smoothing_eps),
                 "info_threshold": float(self.info_threshold),
                 "mst_backend": str(self.mst_backend), "n_samples": int(self.n_samples_)}
+
+    def to_arrays(self) -> dict:
+        """The fitted arrays as :meth:`save` stores them (the tree's own arrays, not copies).
+
+        Returns
+        -------
+        dict of str to ndarray
+            ``parent``, ``p``, ``p_given_parent_present``, ``p_given_parent_absent``,
+            ``order``, ``edge_mi``, each of shape (V,); read them with :meth:`from_saved`.
+        """
+        self._check_fitted()
+        return self._arrays()
+
+    def save_params(self) -> dict:
+        """The JSON-safe parameters :meth:`save` puts in the file header (for :meth:`from_saved`)."""
+        self._check_fitted()
+        return self._header_params()
+
+    @classmethod
+    def from_saved(cls, arrays, params, path, *, prefix: str = "") -> "ChowLiuTree":
+        """A fitted tree from arrays and header params saved inside another model's file.
+
+        Parameters
+        ----------
+        arrays : mapping of str to ndarray
+            Holds ``prefix + name`` for every name of :meth:`to_arrays`.
+        params : dict or fabplace.io.HeaderParams
+            What :meth:`save_params` returned.
+        path : path-like
+            The file, named in error messages.
+        prefix : str, default=""
+            Prefix of the tree's array names in ``arrays`` (e.g. ``"tree_"``).
+
+        Raises
+        ------
+        FormatError
+            Missing, ill-typed or inconsistent arrays or parameters.
+        """
+        return cls._from_saved(arrays, params, path, prefix=prefix)
 
     def degenerate_words(self) -> np.ndarray:
         """Words whose FAB-MAP Chow-Liu term is 0/0 whatever the detector model.

@@ -8,6 +8,7 @@ from __future__ import annotations
 import argparse
 import json
 import logging
+import os
 import sys
 import time
 from pathlib import Path
@@ -15,10 +16,10 @@ from pathlib import Path
 import numpy as np
 
 from . import __version__
+from .maps import VARIANTS  # the place-map registry (cheap: classes load on use)
 
 logger = logging.getLogger("fabplace.cli")
 
-VARIANTS = ("fabmap1", "fabmap2", "lut", "fbo")  # = evaluation.protocol.VARIANTS (kept light here)
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
 
 
@@ -940,9 +941,12 @@ def main(argv=None) -> int:
     level = logging.WARNING if args.quiet else (logging.INFO if args.verbose == 1 else
                                                  logging.DEBUG if args.verbose > 1 else logging.WARNING)
     logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", stream=sys.stderr)
-    import matplotlib
-
-    matplotlib.use("Agg")
+    # headless figures (Agg) without importing matplotlib (0.2-0.5 s) in commands that draw none:
+    # matplotlib reads MPLBACKEND when it is first imported
+    if "matplotlib" in sys.modules:
+        sys.modules["matplotlib"].use("Agg")
+    else:
+        os.environ["MPLBACKEND"] = "Agg"
     from .exceptions import FabplaceError
 
     try:

@@ -13,23 +13,23 @@ Hierarchical localisation against a compact map lives in :mod:`fabplace.hierarch
 """
 from __future__ import annotations
 
-import json
 import logging
 import numbers
 import os
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 
 from .clustering import SelfOrganizingMap, SpectralClustering, check_n_clusters
-from .descriptors.distances import METRICS, _as_matrix
+from .descriptors.distances import check_metric
 from .exceptions import FormatError
 from .io import load_npz, save_npz
+from .validation import check_choice, check_matrix, jsonable_params, jsonable_random_state
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["CompactMap", "build_compact_map", "METHODS"]
+__all__ = ["CompactMap", "build_compact_map", "METHODS", "as_descriptors", "check_metric", "relabel"]
 
 FORMAT_VERSION = 1
 _KIND = "compact_map"
@@ -40,10 +40,33 @@ EXCLUDED = -1
 
 
 # --------------------------------------------------------------------------------------
-# validation helpers (shared with fabplace.hierarchical)
-def _as_descriptors(X, name="descriptors", *, n_features=None, allow_empty=False) -> np.ndarray:
-    """Validate a (n, D) real matrix: finite, C-contiguous float64, D >= 1 (and = n_features)."""
-    arr = _as_matrix(X, name)  # dtype, 2-D, finite (the distances' own checks)
+# validation helpers (public: fabplace.hierarchical validates its queries with them)
+def as_descriptors(X, name="descriptors", *, n_features=None, allow_empty=False) -> np.ndarray:
+    """Validate descriptors for a compact map.
+
+    Parameters
+    ----------
+    X : array-like, shape (n, D)
+        Real values, finite.
+    name : str
+        Name used in error messages.
+    n_features : int, optional
+        Required ``D`` (that of the map).
+    allow_empty : bool, default False
+        Accept ``n == 0`` (a query batch may be empty; a map may not).
+
+    Returns
+    -------
+    ndarray of float64, C-contiguous, shape (n, D)
+
+    Raises
+    ------
+    TypeError
+        Non-real dtype or sparse input.
+    ValueError
+        Not 2-D, NaN/inf, ``D == 0``, ``D != n_features``, or empty when not allowed.
+    """
+    arr = check_matrix(X, name)  # dtype, 2-D, finite
     if n_features is not None and arr.shape[1] != n_features:
         raise ValueError(f"{name} must have D = {n_features} columns (as the map); "
                          f"got shape {arr.shape}")
@@ -52,12 +75,6 @@ def _as_descriptors(X, name="descriptors", *, n_features=None, allow_empty=False
     if arr.shape[0] == 0 and not allow_empty:
         raise ValueError(f"{name} is empty (shape {arr.shape}); a map needs at least one image")
     return arr
-
-
-def _check_metric(metric) -> str:
-    if metric not in METRICS:
-        raise ValueError(f"metric must be one of {METRICS}; got {metric!r}")
-    return metric
 
 
 def _check_positions(positions, n, name="positions"):
@@ -75,8 +92,15 @@ def _check_positions(positions, n, name="positions"):
     return pos
 
 
-def _relabel(labels, n):
+def relabel(labels, n):
     """Map arbitrary integer labels (-1 = excluded) to 0..n_c-1 in sorted label order.
+
+    Parameters
+    ----------
+    labels : array-like of int, shape (n,)
+        Cluster label of each image; -1 (:data:`EXCLUDED`) = the image is in no cluster.
+    n : int
+        Number of images.
 
     Returns
     -------
@@ -107,21 +131,6 @@ def _relabel(labels, n):
     new[keep] = inverse
     return new, values.astype(np.int64)
 
-
-def _jsonable(params: Mapping[str, Any]) -> dict:
-    out = {}
-    for k, v in params.items():
-        if isinstance(v, np.generic):
-            v = v.item()
-        if isinstance(v, tuple):
-            v = list(v)
-        try:
-            json.dumps(v)
-        except (TypeError, ValueError):
-            logger.warning("parameter %s=%r is not JSON-serialisable; not stored", k, v)
-            continue
-        out[k] = v
-    return out
 
 
 # --------------------------------------------------------------------------------------
@@ -176,10 +185,10 @@ class CompactMap:
 
     def __init__(self, descriptors, labels, *, positions=None, metric="euclidean",
                  method="labels", params=None):
-        X = _as_descriptors(descriptors)
+        X = as_descriptors(descriptors)
         n = X.shape[0]
-        self._metric = _check_metric(metric)
-        lab, values = _relabel(labels, n)
+        self._metric = check_metric(metric)
+        lab, values = relabel(labels, n)
         pos = _check_positions(positions, n)
         n_c = values.size
         keep = lab != EXCLUDED
@@ -201,7 +210,7 @@ class CompactMap:
         self._cpos = None if pos is None else np.ascontiguousarray(
             np.add.reduceat(pos[order], indptr[:-1], axis=0) / sizes[:, None])
         self._method = str(method)
-        self._params = _jsonable(params or {})
+        self._params = jsonable_params(params or {})
         for arr in (self._X, self._labels, self._values, self._indptr, self._indices,
                     self._sizes, self._reps, self._pos, self._cpos):
             if arr is not None:
@@ -474,14 +483,13 @@ def build_compact_map(descriptors, n_clusters, *, method="spectral", metric="euc
     TypeError
         Non-integer n_clusters, non-numeric descriptors.
     """
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}; got {method!r}")
-    X = _as_descriptors(descriptors)
-    metric = _check_metric(metric)
+    check_choice("method", method, METHODS)
+    X = as_descriptors(descriptors)
+    metric = check_metric(metric)
     n = X.shape[0]
     n_c = check_n_clusters(n_clusters, n)
     pos = _check_positions(positions, n)
-    rs = random_state if isinstance(random_state, numbers.Integral) else None
+    rs = jsonable_random_state(random_state, warn=False)  # an RNG object is not stored
     params: dict[str, Any] = {"n_clusters": n_c, "random_state": rs, **method_params}
     if method == "downsample":
         if method_params:

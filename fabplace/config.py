@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from typing import Any, Mapping
 
 from .exceptions import FabplaceError
+from .validation import is_jsonable
 
 __all__ = [
     "ConfigError", "Option", "SCHEMA", "DEFAULT_CONFIG", "BOOLEAN_WORDS",
@@ -169,18 +170,10 @@ DEFAULT_CONFIG: dict[str, Any] = _defaults(SCHEMA)
 
 # ------------------------------------------------------------------------------ values
 def _bad(key: str, option: Option, value: Any) -> ConfigError:
-    shown = value if isinstance(value, str) else json.dumps(value) if _jsonable(value) else repr(value)
+    shown = value if isinstance(value, str) else json.dumps(value) if is_jsonable(value) else repr(value)
     if isinstance(shown, str) and len(shown) > 60:
         shown = shown[:57] + "..."
     return ConfigError(f"configuration key {key} must be {option.describe()}, got {shown!r}")
-
-
-def _jsonable(value) -> bool:
-    try:
-        json.dumps(value)
-        return True
-    except (TypeError, ValueError):
-        return False
 
 
 def _parse_number(text: str, kind: str):

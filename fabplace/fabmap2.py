@@ -1,9 +1,10 @@
 """FAB-MAP 2.0: inverted-index inference over binary location models (ALGORITHMS.md section 12).
 
 A :class:`FabMap2` place has a binary model Lz (the OR of its observations). Scores are
-*relative*: the FAB-MAP 1.0 log-likelihood (section 10, the place model being the one-image
-model pi(Lz)) minus the per-query constant ``baseline(z) = sum_q L(z_q, z_pq, 0)`` (the score
-of a place that saw nothing). For one-image places they equal ``FabMap.log_likelihood`` minus
+*relative*, as the place-map protocol allows (:mod:`fabplace.place_map`): the FAB-MAP 1.0
+log-likelihood (section 10, the place model being the one-image model pi(Lz)) minus the
+per-query constant ``log_likelihood_offset(z) = baseline(z) = sum_q L(z_q, z_pq, 0)`` (the
+score of a place that saw nothing). For one-image places they equal ``FabMap.compare`` minus
 that constant, so posteriors are identical. A query touches only the postings of its observed
 words and of their tree children; untouched places keep their default score, and the
 normaliser over the defaults is maintained incrementally.
@@ -15,11 +16,9 @@ import logging
 import numbers
 import os
 import threading
-from pathlib import Path
 
 import numpy as np
 from scipy.special import logsumexp
-from sklearn.utils import check_random_state
 
 from ._kernels.inverted import (
     _accumulate_jit,
@@ -28,19 +27,9 @@ from ._kernels.inverted import (
     _top_k_lse_jit,
     _top_untouched_jit,
 )
-from .chow_liu import ChowLiuTree, _check_binary
-from .exceptions import FormatError, NotFittedError
-from .io import HeaderParams, float_array, load_npz, save_npz
-from .fabmap import (
-    _check_map_params,
-    _detector_array,
-    _term_tables,
-    _updated_models,
-    saved_frames,
-    saved_map_settings,
-    saved_sample_indices,
-)
-from .posterior import PlaceMatch, log_posterior, posterior
+from .exceptions import FormatError
+from .io import float_array
+from .place_map import PlaceMap, csr_arrays, saved_sample_indices, updated_models
 
 logger = logging.getLogger(__name__)
 
@@ -80,7 +69,7 @@ def _grown(arr, need, fill=None):
 def _log_terms(tables, prior, pzge, pzgne):
     """L[q, a, b, c] = log p(z_q = a | z_p = b, one-image place model with Lz_q = c)."""
     V = prior.size
-    pis = [_updated_models(prior[None, :], np.full((1, V), c, dtype=np.uint8), pzge, pzgne)[0]
+    pis = [updated_models(prior[None, :], np.full((1, V), c, dtype=np.uint8), pzge, pzgne)[0]
            for c in (0, 1)]
     L = np.empty((V, 2, 2, 2))
     with np.errstate(divide="ignore"):
@@ -341,7 +330,7 @@ class _InvertedIndex:
         return out
 
 
-class FabMap2:
+class FabMap2(PlaceMap):
     """A FAB-MAP 2.0 map: binary place models in an appendable inverted index.
 
     Parameters
@@ -380,34 +369,28 @@ class FabMap2:
 
     Notes
     -----
-    Relative scores: ``scores(Z) + baseline(Z)[:, None]`` is the FAB-MAP 1.0 log-likelihood of
-    the binary place models (exactly ``FabMap.log_likelihood`` for one-image places). Dense
-    outputs (:meth:`scores`, :meth:`compare`, :meth:`localize`) are O(n_places) by nature;
-    :meth:`top_k` and :meth:`log_normaliser` cost O(postings visited + k). Queries on one map
-    are serialised by a lock (they share scratch buffers).
+    Relative scores (the protocol's per-query constant, :mod:`fabplace.place_map`):
+    ``compare(Z) + log_likelihood_offset(Z)[:, None]`` is the FAB-MAP 1.0 log-likelihood of
+    the binary place models (exactly ``FabMap.compare`` for one-image places), so posteriors
+    are those of FabMap. :meth:`scores`, :meth:`baseline` and :meth:`new_place_score` are the
+    FAB-MAP 2.0 names of :meth:`log_likelihood`, :meth:`log_likelihood_offset` and
+    :meth:`new_place_log_likelihood`. Dense outputs (:meth:`scores`, :meth:`compare`,
+    :meth:`localize`) are O(n_places) by nature; :meth:`top_k` and :meth:`log_normaliser` cost
+    O(postings visited + k). Queries on one map are serialised by a lock (they share scratch
+    buffers). ``save`` stores the places' binary models and frame ids as CSR (not the postings
+    pool), the sampled training rows (CSR) if any, and the exact place defaults and normaliser
+    state, so loaded scores are bit-identical even after :meth:`update_place`.
     """
 
-    def __init__(self, tree, *, p_obs_given_exists=0.39, p_obs_given_absent=0.005,
-                 model="chow_liu", new_place="mean_field", n_samples=3000, smoothing=0.99,
-                 random_state=None):
-        _check_map_params(type(self).__name__, tree, model, new_place, n_samples, smoothing)
-        self.tree = tree
-        self.p_obs_given_exists = p_obs_given_exists
-        self.p_obs_given_absent = p_obs_given_absent
-        self.model = model
-        self.new_place = new_place
-        self.n_samples = int(n_samples)
-        self.smoothing = float(smoothing)
-        self.random_state = random_state
+    variant = "fabmap2"
+    score_offset = "empty_place"
+    _KIND = _KIND
+    FORMAT_VERSION = FORMAT_VERSION
 
-        V = tree.n_words_
-        arrays = {k: np.array(v, copy=True) for k, v in tree._arrays().items()}
-        self._pzge = _detector_array(p_obs_given_exists, "p_obs_given_exists", V)
-        self._pzgne = _detector_array(p_obs_given_absent, "p_obs_given_absent", V)
-        par = arrays["parent"]
-        self._prior = np.ascontiguousarray(arrays["p"], dtype=np.float64)
-        tables = _term_tables(par, self._prior, arrays["p_given_parent_present"],
-                              arrays["p_given_parent_absent"], self._pzge, self._pzgne, model)
+    # the constructor is PlaceMap's (same parameters and defaults); it calls _init_places
+    def _init_places(self):
+        V = self._n_words
+        tables = self._tables
         L = _log_terms(tables, self._prior, self._pzge, self._pzgne)
         if not np.all(np.isfinite(L)):
             q = int(np.flatnonzero(~np.all(np.isfinite(L.reshape(V, -1)), axis=1))[0])
@@ -425,9 +408,10 @@ class FabMap2:
         with np.errstate(divide="ignore"):
             Lmf = np.log(tables[..., 0] * (1.0 - pi_mf) + tables[..., 1] * pi_mf)
         self._Lmf_rel = np.ascontiguousarray(Lmf - self._L0)
-        self._kparent = np.ascontiguousarray(np.where(par >= 0, par, np.arange(V)), dtype=np.int64)
+        self._kparent = self._kernel_parent
+        par = self._tree_arrays["parent"]
         # children CSR; naive Bayes ignores the parent (d2 = 0 exactly), so no children there
-        if model == "chow_liu":
+        if self.model == "chow_liu":
             child = np.flatnonzero(par >= 0)
             child = child[np.argsort(par[child], kind="stable")]
             ccount = np.bincount(par[par >= 0], minlength=V)
@@ -436,12 +420,8 @@ class FabMap2:
             ccount = np.zeros(V, dtype=np.int64)
         self._child_indptr = np.concatenate([[0], np.cumsum(ccount)]).astype(np.int64)
         self._child_indices = child.astype(np.int64)
-        self._n_words = V
         self._index = self._new_index()
         self._train_index = None
-        self._training_indices = None
-        self._frames: list[list[int]] = []
-        self._n_frames = 0
         self.last_query_stats_ = {"postings_visited": 0, "places_touched": 0}
 
     def _new_index(self):
@@ -458,11 +438,6 @@ class FabMap2:
         return self._index.n
 
     @property
-    def n_words(self) -> int:
-        """Number of observation bits V."""
-        return self._n_words
-
-    @property
     def deltas_(self) -> np.ndarray:
         """Per-word d1..d4, shape (V, 4) (a copy)."""
         return self._deltas.copy()
@@ -471,18 +446,6 @@ class FabMap2:
     def defaults_(self) -> np.ndarray:
         """default_i, shape (n_places,) (a copy)."""
         return self._index.defaults[: self._index.n].copy()
-
-    @property
-    def place_frames_(self) -> list[list[int]]:
-        """Frame ids of each place's observations (a copy)."""
-        return [list(f) for f in self._frames]
-
-    @property
-    def training_indices_(self) -> np.ndarray:
-        """Rows of the :meth:`add_training` input used as samples (sorted)."""
-        if self._training_indices is None:
-            raise NotFittedError("no training samples: call add_training(X) first")
-        return self._training_indices.copy()
 
     @property
     def postings_nnz(self) -> int:
@@ -504,159 +467,96 @@ class FabMap2:
         place = self._check_place(place)
         return np.sort(self._index.words_of(place)).astype(np.int64)
 
-    def location_models_binary(self) -> np.ndarray:
-        """Dense Lz matrix, uint8 of shape (n_places, V) (for inspection and tests)."""
-        out = np.zeros((self.n_places, self._n_words), dtype=np.uint8)
-        for i in range(self.n_places):
-            out[i, self._index.words_of(i)] = 1
+    def place_models(self, places=None) -> np.ndarray:
+        """Binary models Lz of the given places (all if None), uint8 of shape (m, V)."""
+        idx = self._check_places(places)
+        ids = range(self.n_places) if idx is None else idx.tolist()
+        out = np.zeros((len(ids), self._n_words), dtype=np.uint8)
+        for r, i in enumerate(ids):
+            out[r, self._index.words_of(i)] = 1
         return out
 
-    def __repr__(self) -> str:
-        return (f"FabMap2(n_words={self._n_words}, n_places={self.n_places}, "
-                f"model={self.model!r}, new_place={self.new_place!r})")
+    def location_models_binary(self) -> np.ndarray:
+        """Dense Lz matrix, uint8 of shape (n_places, V) (for inspection and tests)."""
+        return self.place_models()
 
     # ------------------------------------------------------------------ helpers
-    def _obs(self, Z, name="Z"):
-        return _check_binary(Z, name=name, allow_1d=True, n_words=self._n_words)
-
-    def _one_obs(self, z, name="z"):
-        Z = self._obs(z, name)
-        if Z.shape[0] != 1:
-            raise ValueError(f"{name} must be one observation of shape ({self._n_words},), got "
-                             f"{Z.shape[0]} rows")
-        return Z
-
-    def _check_place(self, place):
-        if isinstance(place, bool) or not isinstance(place, numbers.Integral) \
-                or not 0 <= place < self.n_places:
-            raise ValueError(f"place must be an integer in [0, {self.n_places}), got {place!r}")
-        return int(place)
-
     def _terms(self, Z, table):
         q = np.arange(self._n_words)
         return table[q[None, :], Z, Z[:, self._kparent]].sum(axis=1)
 
-    # ------------------------------------------------------------------ building
-    def add(self, Z, *, frame_ids=None) -> np.ndarray:
-        """Add each observation as a new place (Lz = the observation).
-
-        Parameters
-        ----------
-        Z : array-like of {0, 1} or sparse, shape (n, V) or (V,)
-        frame_ids : sequence of int, length n, optional
-            Default = running count of observations added.
-
-        Returns
-        -------
-        ndarray of int64, shape (n,)
-            Indices of the new places.
-        """
-        Z = self._obs(Z)
-        n = Z.shape[0]
-        if frame_ids is None:
-            ids = list(range(self._n_frames, self._n_frames + n))
-        else:
-            ids = [int(f) for f in np.asarray(frame_ids, dtype=np.int64).ravel()]
-            if len(ids) != n:
-                raise ValueError(f"frame_ids has {len(ids)} entries for {n} observations")
-        if self.n_places + n > np.iinfo(np.int32).max:
+    # ------------------------------------------------------------------ PlaceMap hooks
+    def _add_places(self, Z):
+        # Lz = the observation
+        if self.n_places + Z.shape[0] > np.iinfo(np.int32).max:
             raise ValueError("FabMap2 holds at most 2**31 - 1 places (int32 postings)")
-        new = self._index.add(Z)
-        self._frames.extend([f] for f in ids)
-        self._n_frames += n
-        return new
+        return self._index.add(Z)
 
-    def update_place(self, place, z, *, frame_id=None) -> None:
-        """OR another observation into place ``place`` (its words gain Lz = 1).
+    def _update_place_model(self, place, Z):
+        self._index.update(place, Z[0])  # OR the observation's words into Lz
 
-        Parameters
-        ----------
-        place : int
-        z : array-like of {0, 1}, shape (V,) or (1, V)
-        frame_id : int, optional
-        """
-        place = self._check_place(place)
-        Z = self._one_obs(z)
-        self._index.update(place, Z[0])
-        self._frames[place].append(self._n_frames if frame_id is None else int(frame_id))
-        self._n_frames += 1
-
-    def add_training(self, X) -> "FabMap2":
-        """Training observations of the sampled new place, scored through their own index.
-
-        ``n_samples`` rows are drawn without replacement (seeded by ``random_state``), or all
-        rows if fewer. Replaces earlier samples.
-
-        Parameters
-        ----------
-        X : array-like of {0, 1} or sparse, shape (N, V), N >= 1
-
-        Returns
-        -------
-        self
-        """
-        X = self._obs(X, "X")
-        n = X.shape[0]
-        if n == 0:
-            raise ValueError("add_training needs at least one training observation")
-        if n > self.n_samples:
-            rng = check_random_state(self.random_state)
-            idx = np.sort(rng.choice(n, size=self.n_samples, replace=False)).astype(np.int64)
-        else:
-            idx = np.arange(n, dtype=np.int64)
+    def _set_training_samples(self, X):
+        # scored through their own index, one one-image place per sample
         index = self._new_index()
-        index.add(np.ascontiguousarray(X[idx]))
+        index.add(np.ascontiguousarray(X))
         index._maybe_rebuild(force=True)
         self._train_index = index
-        self._training_indices = idx
-        return self
+
+    def _has_training_samples(self) -> bool:
+        return self._train_index is not None
+
+    def _place_scores(self, Z, places=None, out=None):
+        if out is None:
+            m = self.n_places if places is None else places.size
+            out = np.empty((Z.shape[0], m))
+        for k in range(Z.shape[0]):
+            row = self._index.dense(Z[k])
+            out[k] = row if places is None else row[places]
+        return out
+
+    def _mean_field_new_place(self, Z):
+        return self._terms(Z, self._Lmf_rel)
+
+    def _sampled_new_place(self, Z):
+        ix = self._train_index
+        return np.array([ix.query(Z[k], norm=True)[4] for k in range(Z.shape[0])]) - np.log(ix.n)
+
+    def _model_arrays(self):
+        ix = self._index
+        n = ix.n
+        with ix.lock:  # a consistent snapshot if another thread queries or adds
+            rows = [np.sort(ix.words_of(i)).astype(np.int32) for i in range(n)]
+            defaults = ix.defaults[:n].copy()
+            s_all = np.nan if ix.s_all is None else float(ix.s_all)
+        arrays = csr_arrays("places", rows)
+        arrays["defaults"] = defaults
+        arrays["log_sum_defaults"] = np.asarray(s_all, dtype=np.float64)
+        if self._train_index is not None:
+            tix = self._train_index
+            arrays.update(csr_arrays("training_rows", [tix.words_of(i).astype(np.int32)
+                                                      for i in range(tix.n)]))
+        return arrays, n
 
     # ------------------------------------------------------------------ scoring
-    def baseline(self, Z) -> np.ndarray:
+    def log_likelihood_offset(self, Z) -> np.ndarray:
         """The per-query constant: log p(Z | a place that saw nothing), shape (n_query,).
 
-        ``scores(Z) + baseline(Z)[:, None]`` is the FAB-MAP 1.0 log-likelihood.
+        ``compare(Z) + log_likelihood_offset(Z)[:, None]`` is the FAB-MAP 1.0 log-likelihood.
         """
-        return self._terms(self._obs(Z), self._L0)
+        return self._terms(self.check_observations(Z), self._L0)
+
+    def baseline(self, Z) -> np.ndarray:
+        """:meth:`log_likelihood_offset` (its FAB-MAP 2.0 name), shape (n_query,)."""
+        return self.log_likelihood_offset(Z)
 
     def scores(self, Z) -> np.ndarray:
-        """Relative scores of every place, shape (n_query, n_places)."""
-        Z = self._obs(Z)
-        out = np.empty((Z.shape[0], self.n_places))
-        for k in range(Z.shape[0]):
-            out[k] = self._index.dense(Z[k])
-        return out
-
-    def _new_place(self, Z):
-        nq = Z.shape[0]
-        if self.new_place is None:
-            return np.full(nq, -np.inf)
-        if self.new_place == "mean_field":
-            return self._terms(Z, self._Lmf_rel)
-        if self._train_index is None:
-            raise NotFittedError("new_place='sampled' needs training observations: call "
-                                 "add_training(X) before comparing")
-        ix = self._train_index
-        return np.array([ix.query(Z[k], norm=True)[4] for k in range(nq)]) - np.log(ix.n)
+        """Relative scores of every place, shape (n_query, n_places) (= :meth:`log_likelihood`)."""
+        return self.log_likelihood(Z)
 
     def new_place_score(self, Z) -> np.ndarray:
-        """Relative log-likelihood of the new place (same baseline), shape (n_query,)."""
-        return self._new_place(self._obs(Z))
-
-    def compare(self, Z) -> np.ndarray:
-        """Relative scores of the new place and every place; never changes the map.
-
-        Returns
-        -------
-        ndarray of float64, shape (n_query, 1 + n_places)
-            Column 0 = new place, column j + 1 = place j.
-        """
-        Z = self._obs(Z)
-        out = np.empty((Z.shape[0], 1 + self.n_places))
-        out[:, 0] = self._new_place(Z)
-        for k in range(Z.shape[0]):
-            out[k, 1:] = self._index.dense(Z[k])
-        return out
+        """Relative log-likelihood of the new place (same baseline), shape (n_query,)
+        (= :meth:`new_place_log_likelihood`)."""
+        return self.new_place_log_likelihood(Z)
 
     def log_normaliser(self, Z, *, include_new=True) -> np.ndarray:
         """logsumexp of the relative scores over all places (and the new place), uniform prior.
@@ -668,7 +568,7 @@ class FabMap2:
         -------
         ndarray of float64, shape (n_query,)
         """
-        Z = self._obs(Z)
+        Z = self.check_observations(Z)
         out = np.empty(Z.shape[0])
         for k in range(Z.shape[0]):
             _, _, visited, _, lse = self._index.query(Z[k], norm=True)
@@ -693,7 +593,7 @@ class FabMap2:
         """
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
             raise ValueError(f"k must be an integer >= 0, got {k!r}")
-        Z = self._one_obs(z)
+        Z = self.check_observation(z)
         ids, _, visited, top, _ = self._index.query(Z[0], k=int(k))
         self.last_query_stats_ = {"postings_visited": visited, "places_touched": int(ids.size)}
         return top
@@ -711,97 +611,19 @@ class FabMap2:
         """
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
             raise ValueError(f"k must be an integer >= 0, got {k!r}")
-        Z = self._one_obs(z)
+        Z = self.check_observation(z)
         ids, _, visited, top, lse = self._index.query(Z[0], k=int(k), norm=True)
         self.last_query_stats_ = {"postings_visited": visited, "places_touched": int(ids.size)}
         return top[0], top[1], float(np.logaddexp(lse, self._new_place(Z)[0]))
 
     def query_stats(self, z) -> dict:
         """Cost of one index query: postings visited and places touched."""
-        Z = self._one_obs(z)
+        Z = self.check_observation(z)
         ids, _, visited, _, _ = self._index.query(Z[0])
         self.last_query_stats_ = {"postings_visited": visited, "places_touched": int(ids.size)}
         return dict(self.last_query_stats_)
 
-    def localize(self, z, *, add=False, frame_id=None, log_prior=None) -> PlaceMatch:
-        """Posterior over {new place, places} for one query (as :meth:`FabMap.localize`).
-
-        ``PlaceMatch.log_likelihood`` holds relative scores; posteriors are unaffected.
-        """
-        Z = self._one_obs(z)
-        n_hyp = 1 + self.n_places
-        if self.new_place is None and self.n_places == 0:
-            raise ValueError("nothing to localize against: the map has no places and "
-                             "new_place=None")
-        if log_prior is not None:
-            lp = np.asarray(log_prior, dtype=np.float64)
-            if lp.shape != (n_hyp,):
-                raise ValueError(f"log_prior must have shape ({n_hyp},) = 1 + n_places, got "
-                                 f"{lp.shape}")
-        elif self.new_place is None:
-            lp = np.zeros(n_hyp)
-        else:
-            lp = None
-        if self.new_place is None:
-            lp = lp.copy()
-            lp[0] = -np.inf
-        ll = self.compare(Z)[0]
-        match = PlaceMatch(log_likelihood=ll, log_posterior=log_posterior(ll, lp),
-                           posterior=posterior(ll, lp, smoothing=self.smoothing))
-        if add:
-            self.add(Z, frame_ids=None if frame_id is None else [frame_id])
-        return match
-
     # ------------------------------------------------------------------ persistence
-    def save(self, path: str | os.PathLike) -> Path:
-        """Save the map (.npz, kind "fabmap2_map", format version 1) atomically.
-
-        Stored: the tree arrays, the places' binary models and frame ids as CSR (not the
-        postings pool), the sampled training rows (CSR) if any, the exact place defaults and
-        normaliser state (so loaded scores are bit-identical even after :meth:`update_place`),
-        and all constructor parameters in the header.
-
-        Parameters
-        ----------
-        path : path-like
-            Destination; ``.npz`` is appended if missing.
-
-        Returns
-        -------
-        Path
-            The path written.
-        """
-        ix = self._index
-        n = ix.n
-        with ix.lock:  # a consistent snapshot if another thread queries or adds
-            rows = [np.sort(ix.words_of(i)).astype(np.int32) for i in range(n)]
-            defaults = ix.defaults[:n].copy()
-            s_all = np.nan if ix.s_all is None else float(ix.s_all)
-        arrays = {f"tree_{k}": np.asarray(v) for k, v in self.tree._arrays().items()}
-        arrays.update(_csr_arrays("places", rows))
-        arrays.update(_csr_arrays("frames", [np.asarray(f, dtype=np.int64) for f in self._frames],
-                                  dtype=np.int64))
-        arrays["defaults"] = defaults
-        arrays["log_sum_defaults"] = np.asarray(s_all, dtype=np.float64)
-        arrays["p_obs_given_exists"] = np.asarray(self.p_obs_given_exists, dtype=np.float64)
-        arrays["p_obs_given_absent"] = np.asarray(self.p_obs_given_absent, dtype=np.float64)
-        if self._train_index is not None:
-            tix = self._train_index
-            arrays.update(_csr_arrays("training_rows", [tix.words_of(i).astype(np.int32)
-                                                   for i in range(tix.n)]))
-            arrays["training_indices"] = self._training_indices
-        rs = self.random_state
-        if rs is not None and not (isinstance(rs, numbers.Integral) and not isinstance(rs, bool)):
-            logger.warning("random_state %r cannot be saved; storing None", rs)
-            rs = None
-        params = {
-            "model": self.model, "new_place": self.new_place, "n_samples": self.n_samples,
-            "smoothing": self.smoothing, "random_state": None if rs is None else int(rs),
-            "n_frames": self._n_frames, "n_words": self._n_words, "n_places": n,
-            "tree": self.tree._header_params(),
-        }
-        return save_npz(path, _KIND, arrays, format_version=FORMAT_VERSION, params=params)
-
     @classmethod
     def load(cls, path: str | os.PathLike) -> "FabMap2":
         """Load a map written by :meth:`save`; the index is rebuilt compact.
@@ -822,18 +644,10 @@ class FabMap2:
         FormatError
             Missing, truncated, wrong-kind, future-version or inconsistent file.
         """
-        arrays, header = load_npz(
-            path, _KIND, max_version=FORMAT_VERSION,
-            required=("tree_parent", "tree_p", "tree_p_given_parent_present",
-                      "tree_p_given_parent_absent", "tree_order", "tree_edge_mi",
-                      "places_indptr", "places_indices", "frames_indptr", "frames_indices",
-                      "defaults", "log_sum_defaults", "p_obs_given_exists",
-                      "p_obs_given_absent"))
-        hp = HeaderParams(header["params"], path)
-        tree = ChowLiuTree._from_saved(arrays, hp.section("tree", default={}), path,
-                                       prefix="tree_")
+        arrays, hp, tree, settings = cls._read_saved(
+            path, ("places_indptr", "places_indices", "frames_indptr", "frames_indices",
+                   "defaults", "log_sum_defaults", "p_obs_given_exists", "p_obs_given_absent"))
         V = tree.n_words_
-        settings = saved_map_settings(hp, arrays, path, V)
         try:
             Lz = _csr_dense("places", arrays, V)
             Xs = _csr_dense("training_rows", arrays, V) if "training_rows_indptr" in arrays \
@@ -841,11 +655,7 @@ class FabMap2:
         except (KeyError, ValueError) as exc:
             raise FormatError(f"{path}: invalid FAB-MAP 2.0 map ({exc})") from exc
         n = Lz.shape[0]
-        if hp.integer("n_places", low=0, default=n) != n:
-            raise FormatError(f"{path}: header says {hp.raw('n_places')} places, the file "
-                              f"holds {n}")
-        frames = saved_frames(arrays, path, n)
-        n_frames = hp.integer("n_frames", low=0, default=sum(len(f) for f in frames))
+        frames, n_frames = cls._saved_bookkeeping(hp, arrays, path, n)
         defaults = float_array(arrays, "defaults", path, shape=(n,))
         s_all = np.asarray(arrays["log_sum_defaults"])
         # nan = not known (recomputed on demand); otherwise the running logsumexp of the
@@ -884,14 +694,6 @@ class FabMap2:
             fm._train_index = tix
             fm._training_indices = idx
         return fm
-
-
-def _csr_arrays(prefix, rows, dtype=np.int32):
-    """``{prefix_indptr, prefix_indices}`` of a list of 1-D integer arrays."""
-    indptr = np.zeros(len(rows) + 1, dtype=np.int64)
-    indptr[1:] = np.cumsum([r.size for r in rows], dtype=np.int64)
-    indices = np.concatenate(rows).astype(dtype) if rows else np.empty(0, dtype=dtype)
-    return {f"{prefix}_indptr": indptr, f"{prefix}_indices": indices}
 
 
 def _csr_parts(prefix, arrays):

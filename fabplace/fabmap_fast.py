@@ -39,8 +39,9 @@ from ._kernels.fast import (
     _qlog,
 )
 from .exceptions import FormatError
-from .fabmap import _PARALLEL_MIN_PLACES, FabMap
+from .fabmap import FabMap
 from .io import peek_params
+from .place_map import PARALLEL_MIN_PLACES
 
 logger = logging.getLogger(__name__)
 
@@ -84,7 +85,7 @@ def _check_fbo_params(rejection_threshold, psgd, bisection_start, bisection_iter
 
 def _one_image_model(prior, z, pzge, pzgne):
     """The location model after one observation z of every word, computed with the same
-    operations as ``fabmap._updated_models`` (so the map's models compare equal to it); NaN
+    operations as :func:`fabplace.place_map.updated_models` (so the map's models compare equal to it); NaN
     where that observation is impossible (no place can then be in this state)."""
     a = pzge if z else 1.0 - pzge
     b = pzgne if z else 1.0 - pzgne
@@ -184,6 +185,10 @@ class _ApproxFabMap(FabMap):
     def _approx(self, Z, models, codes, binary):
         raise NotImplementedError
 
+    def get_params(self) -> dict:
+        """Constructor keywords (all but ``tree``), the variant's own included."""
+        return {**super().get_params(), **self._variant_params()}
+
     def __getstate__(self):
         state = self.__dict__.copy()
         del state["_codes_lock"]
@@ -229,10 +234,10 @@ class _ApproxFabMap(FabMap):
         codes, binary = self._codes_for(models)
         return self._approx(Z, models, codes, binary)
 
-    def update_place(self, place, z, *, frame_id=None) -> None:
-        super().update_place(place, z, frame_id=frame_id)
+    def _update_place_model(self, place, Z):
+        super()._update_place_model(place, Z)
         with self._codes_lock:
-            self._map_codes.refresh(int(place), self._buf[int(place)])
+            self._map_codes.refresh(place, self._buf[place])
 
     # ----------------------------------------------------------------------------------
     def _extra_header_params(self) -> dict:
@@ -248,12 +253,12 @@ class _ApproxFabMap(FabMap):
         FormatError
             Unreadable file, or a file saved by the other variant.
         """
-        params = _header_params(path)  # cheap: reads only the header member
+        params = peek_params(path)  # cheap: only the header member; {} if unreadable
         variant = params.get("variant")
         if variant is not None and variant != cls.variant:
             raise FormatError(f"{path}: holds a {str(variant)[:40]!r} map, not a "
-                              f"{cls.variant!r} one; use fabplace.fabmap_fast.load(path) to get "
-                              "the right class")
+                              f"{cls.variant!r} one; use fabplace.fabmap_fast.load(path) (= "
+                              "fabplace.maps.load_map) to get the right class")
         fm = super().load(path)
         if variant is None:
             logger.info("%s holds an exact FabMap; loading it as %s with default parameters",
@@ -267,11 +272,6 @@ class _ApproxFabMap(FabMap):
         except (TypeError, ValueError) as exc:
             raise FormatError(f"{path}: invalid {variant} parameters ({exc})") from exc
         return fm
-
-
-def _header_params(path) -> dict:
-    """Header params of a fabplace .npz ({} if unreadable: the loader reports it)."""
-    return peek_params(path)
 
 
 # ------------------------------------------------------------------------- LUT
@@ -346,7 +346,7 @@ class FabMapLUT(_ApproxFabMap):
         self._impossible = impossible
 
     def _approx(self, Z, models, codes, binary):
-        fn = _lut_log_likelihood_parallel if models.shape[0] > _PARALLEL_MIN_PLACES \
+        fn = _lut_log_likelihood_parallel if models.shape[0] > PARALLEL_MIN_PLACES \
             else _lut_log_likelihood_serial
         return fn(Z, self._kernel_parent, self._tables, self._itable, self._impossible,
                   codes, binary, models, self._scale, self._inv_scale)
@@ -461,33 +461,18 @@ class FabMapFBO(_ApproxFabMap):
 
     def _approx(self, Z, models, codes, binary):
         nq, n = Z.shape[0], models.shape[0]
-        fn = _fbo_log_likelihood_parallel if nq > 1 and nq * n > _PARALLEL_MIN_PLACES \
+        fn = _fbo_log_likelihood_parallel if nq > 1 and nq * n > PARALLEL_MIN_PLACES \
             else _fbo_log_likelihood_serial
         return fn(Z, self._kernel_parent, self._tables, self._ltab, self._dtab, self._cand_q,
                   self._cand_s, self._pvar, codes, binary, models, self._log_rt, self.psgd,
                   self.bisection_start, self.bisection_iterations)
 
 
-_VARIANTS = {FabMapLUT.variant: FabMapLUT, FabMapFBO.variant: FabMapFBO}
-
-
 def load(path: str | os.PathLike) -> FabMap:
-    """Load a place map as the class it was saved from (FabMap, FabMapLUT or FabMapFBO).
+    """Load a place map as the class it was saved from: :func:`fabplace.maps.load_map`.
 
-    Parameters
-    ----------
-    path : path-like
-
-    Returns
-    -------
-    FabMap
-        A :class:`FabMapLUT` / :class:`FabMapFBO` if the header names that variant, else a
-        plain :class:`~fabplace.fabmap.FabMap`.
+    Kept for callers of the former FAB-MAP 1.0 loader; it now opens every variant's file.
     """
-    variant = _header_params(path).get("variant")
-    if variant is None:
-        return FabMap.load(path)
-    if not isinstance(variant, str) or variant not in _VARIANTS:
-        raise FormatError(f"{path}: unknown FAB-MAP variant {str(variant)[:40]!r}; known: "
-                          f"{sorted(_VARIANTS)}")
-    return _VARIANTS[variant].load(path)
+    from .maps import load_map
+
+    return load_map(path)

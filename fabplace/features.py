@@ -7,9 +7,7 @@ cleanly (Dask, multiprocessing) and are safe to share between threads.
 """
 from __future__ import annotations
 
-import inspect
 import logging
-import numbers
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,11 +16,14 @@ import numpy as np
 
 from .exceptions import FabplaceError
 from .images import to_grey
+from .params import ParamsMixin
+from .validation import check_float, check_int
 
 logger = logging.getLogger(__name__)
 
 __all__ = [
     "Features",
+    "OpenCVExtractor",
     "SiftExtractor",
     "OrbExtractor",
     "EXTRACTORS",
@@ -142,79 +143,33 @@ def _keypoints_to_array(keypoints) -> np.ndarray:
     ).reshape(-1, 4)
 
 
-def _check_int(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an integer; got {value!r}")
-    if value < low:
-        raise ValueError(f"{name} must be >= {low}; got {value}")
-    return int(value)
+class OpenCVExtractor(ParamsMixin):
+    """Common machinery of the OpenCV keypoint extractors.
 
+    Subclasses set the class attributes below and ``_create()`` (the OpenCV detector,
+    built from validated parameters). Parameters (``get_params`` / ``set_params``,
+    ``repr``, equality) come from :class:`fabplace.params.ParamsMixin`.
 
-def _check_float(name: str, value, low: float, *, strict: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a number; got {value!r}")
-    value = float(value)
-    if not np.isfinite(value) or value < low or (strict and value == low):
-        op = ">" if strict else ">="
-        raise ValueError(f"{name} must be finite and {op} {low}; got {value}")
-    return value
-
-
-class _OpenCVExtractor:
-    """Common machinery of the OpenCV keypoint extractors."""
+    Attributes
+    ----------
+    name : str
+        Registry name (a key of :data:`EXTRACTORS`).
+    binary : bool
+        True for packed binary descriptors (compared with the Hamming distance).
+    descriptor_size : int
+        ``D``: floats per descriptor, or bytes for binary ones.
+    descriptor_dtype : type
+        ``numpy.float32`` or ``numpy.uint8``.
+    """
 
     name: str = ""
     binary: bool = False
     descriptor_size: int = 0
     descriptor_dtype: type = np.float32
 
-    @classmethod
-    def _param_names(cls) -> list[str]:
-        sig = inspect.signature(cls.__init__)
-        return [p for p in sig.parameters if p != "self"]
-
-    def get_params(self, deep: bool = True) -> dict[str, Any]:
-        """Constructor parameters as a JSON-serialisable dict.
-
-        Returns
-        -------
-        dict
-            ``{name: value}``; ``type(self)(**params)`` rebuilds the extractor.
-        """
-        out: dict[str, Any] = {}
-        for p in self._param_names():
-            v = getattr(self, p)
-            if isinstance(v, numbers.Integral) and not isinstance(v, bool):
-                v = int(v)
-            elif isinstance(v, numbers.Real) and not isinstance(v, bool):
-                v = float(v)
-            out[p] = v
-        return out
-
-    def set_params(self, **params) -> "_OpenCVExtractor":
-        """Set constructor parameters (scikit-learn style); returns ``self``."""
-        valid = set(self._param_names())
-        for k, v in params.items():
-            if k not in valid:
-                raise ValueError(
-                    f"invalid parameter {k!r} for {type(self).__name__}; valid: {sorted(valid)}"
-                )
-            setattr(self, k, v)
-        return self
-
-    def __repr__(self) -> str:
-        args = ", ".join(f"{k}={v!r}" for k, v in self.get_params().items())
-        return f"{type(self).__name__}({args})"
-
-    def __eq__(self, other) -> bool:
-        return type(self) is type(other) and self.get_params() == other.get_params()
-
-    def __hash__(self) -> int:
-        return hash((type(self).__name__, tuple(sorted(self.get_params().items()))))
-
     def upsample_factor(self, shape) -> int:
         """Integer factor applied before detection: ceil(min_side / shorter side), or 1."""
-        min_side = _check_int("min_side", self.min_side, 0)
+        min_side = check_int("min_side", self.min_side, 0)
         short = min(int(shape[0]), int(shape[1]))
         if min_side == 0 or short >= min_side:
             return 1
@@ -258,7 +213,7 @@ class _OpenCVExtractor:
         return Features(kp, desc, self.binary)
 
 
-class SiftExtractor(_OpenCVExtractor):
+class SiftExtractor(OpenCVExtractor):
     """SIFT keypoints with 128-D float32 descriptors (OpenCV ``cv2.SIFT``).
 
     Parameters
@@ -278,16 +233,10 @@ class SiftExtractor(_OpenCVExtractor):
         factor ceil(min_side / shorter side)) before detection; keypoints are reported in
         original pixels. 0 turns it off.
 
-    Attributes
-    ----------
-    name : str
-        ``"sift"``.
-    binary : bool
-        False.
-    descriptor_size : int
-        128.
-    descriptor_dtype : type
-        ``numpy.float32``.
+    Notes
+    -----
+    Class attributes (see :class:`OpenCVExtractor`): ``name = "sift"``, ``binary = False``,
+    ``descriptor_size = 128``, ``descriptor_dtype = numpy.float32``.
     """
 
     name = "sift"
@@ -319,17 +268,15 @@ class SiftExtractor(_OpenCVExtractor):
                 "opencv-python(-headless) >= 4.4 (pip install -U opencv-python-headless)"
             )
         return cv2.SIFT_create(
-            nfeatures=_check_int("n_features", self.n_features, 0),
-            nOctaveLayers=_check_int("n_octave_layers", self.n_octave_layers, 1),
-            contrastThreshold=_check_float(
-                "contrast_threshold", self.contrast_threshold, 0.0, strict=False
-            ),
-            edgeThreshold=_check_float("edge_threshold", self.edge_threshold, 0.0),
-            sigma=_check_float("sigma", self.sigma, 0.0),
+            nfeatures=check_int("n_features", self.n_features, 0),
+            nOctaveLayers=check_int("n_octave_layers", self.n_octave_layers, 1),
+            contrastThreshold=check_float("contrast_threshold", self.contrast_threshold, 0.0),
+            edgeThreshold=check_float("edge_threshold", self.edge_threshold, 0.0, strict_low=True),
+            sigma=check_float("sigma", self.sigma, 0.0, strict_low=True),
         )
 
 
-class OrbExtractor(_OpenCVExtractor):
+class OrbExtractor(OpenCVExtractor):
     """ORB keypoints with 256-bit binary descriptors (32 uint8 bytes; OpenCV ``cv2.ORB``).
 
     Parameters
@@ -351,16 +298,11 @@ class OrbExtractor(_OpenCVExtractor):
         factor ceil(min_side / shorter side)) before detection; keypoints are reported in
         original pixels. 0 turns it off.
 
-    Attributes
-    ----------
-    name : str
-        ``"orb"``.
-    binary : bool
-        True (compare with the Hamming distance).
-    descriptor_size : int
-        32 (bytes).
-    descriptor_dtype : type
-        ``numpy.uint8``.
+    Notes
+    -----
+    Class attributes (see :class:`OpenCVExtractor`): ``name = "orb"``, ``binary = True``
+    (compare with the Hamming distance), ``descriptor_size = 32`` (bytes),
+    ``descriptor_dtype = numpy.uint8``.
     """
 
     name = "orb"
@@ -388,24 +330,27 @@ class OrbExtractor(_OpenCVExtractor):
         self.patch_size = patch_size
 
     def _create(self):
-        scale = _check_float("scale_factor", self.scale_factor, 1.0)
+        scale = check_float("scale_factor", self.scale_factor, 1.0, strict_low=True)
         return cv2.ORB_create(
-            nfeatures=_check_int("n_features", self.n_features, 1),
+            nfeatures=check_int("n_features", self.n_features, 1),
             scaleFactor=scale,
-            nlevels=_check_int("n_levels", self.n_levels, 1),
-            edgeThreshold=_check_int("edge_threshold", self.edge_threshold, 0),
+            nlevels=check_int("n_levels", self.n_levels, 1),
+            edgeThreshold=check_int("edge_threshold", self.edge_threshold, 0),
             firstLevel=0,
             WTA_K=2,  # 2 keeps descriptors as plain bit strings (Hamming distance)
             scoreType=cv2.ORB_HARRIS_SCORE,
-            patchSize=_check_int("patch_size", self.patch_size, 2),
-            fastThreshold=_check_int("fast_threshold", self.fast_threshold, 0),
+            patchSize=check_int("patch_size", self.patch_size, 2),
+            fastThreshold=check_int("fast_threshold", self.fast_threshold, 0),
         )
 
 
-EXTRACTORS: dict[str, type[_OpenCVExtractor]] = {"sift": SiftExtractor, "orb": OrbExtractor}
+EXTRACTORS: dict[str, type[OpenCVExtractor]] = {"sift": SiftExtractor, "orb": OrbExtractor}
+
+# Old private name of the base class (kept for callers that patch it, e.g. the tests).
+_OpenCVExtractor = OpenCVExtractor
 
 
-def make_extractor(name: str, **params) -> _OpenCVExtractor:
+def make_extractor(name: str, **params) -> OpenCVExtractor:
     """Build an extractor by name.
 
     Parameters
@@ -436,6 +381,6 @@ def make_extractor(name: str, **params) -> _OpenCVExtractor:
     return cls(**params)
 
 
-def extractor_from_params(name: str, params: dict[str, Any] | None = None) -> _OpenCVExtractor:
+def extractor_from_params(name: str, params: dict[str, Any] | None = None) -> OpenCVExtractor:
     """Rebuild an extractor from its name and :meth:`get_params` dict (e.g. from a file header)."""
     return make_extractor(name, **dict(params or {}))

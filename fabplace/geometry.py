@@ -19,7 +19,7 @@ from .features import Features
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["GeometricCheck", "verify_pair"]
+__all__ = ["GeometricCheck", "verify_pair", "verify_candidates"]
 
 _MIN_MATCHES = 8  # the 8-point minimum; RANSAC on fewer matches says nothing
 
@@ -179,3 +179,46 @@ def verify_pair(
         accepted=bool(n_inliers >= min_inliers),
         inlier_ratio=float(n_inliers) / n_matches,
     )
+
+
+def verify_candidates(
+    features: Features,
+    candidates,
+    reference_features,
+    **verify_kwargs,
+) -> tuple[int, GeometricCheck | None]:
+    """Verify candidate places in turn; the first that passes is the loop closure.
+
+    The one candidate-verification rule of fabplace, shared by the online detector
+    (:class:`~fabplace.loop_closure.LoopClosureDetector`) and the offline traverse protocol
+    (:mod:`fabplace.evaluation`), so offline figures predict online ones.
+
+    Parameters
+    ----------
+    features : Features
+        The query's local features.
+    candidates : sequence of int
+        Places to try, most probable first (e.g. the ``verify_top_k`` best).
+    reference_features : callable
+        ``reference_features(place) -> Features`` of a candidate place (e.g.
+        ``VerificationStore.get`` or ``list.__getitem__``).
+    **verify_kwargs
+        Passed to :func:`verify_pair` (``ratio``, ``min_inliers``, ``random_state``, ...).
+
+    Returns
+    -------
+    place : int
+        The first candidate that passed, or -1 when none did (or there were none).
+    check : GeometricCheck or None
+        The passing candidate's check; when none passed, the check of the first (most
+        probable) candidate, so a caller can still report its inliers; None without
+        candidates.
+    """
+    first = None
+    for cand in candidates:
+        check = verify_pair(features, reference_features(int(cand)), **verify_kwargs)
+        if check.accepted:
+            return int(cand), check
+        if first is None:
+            first = check
+    return -1, first

@@ -25,9 +25,11 @@ from typing import Sequence
 
 import numpy as np
 
-from .compact import EXCLUDED, CompactMap, _as_descriptors, _check_metric, _relabel
+from .compact import EXCLUDED, CompactMap
+from .compact import as_descriptors as _as_descriptors, relabel as _relabel
+from .descriptors.distances import check_metric as _check_metric
 from .descriptors.distances import pairwise_distances
-from .posterior import PlaceMatch, log_posterior, posterior
+from .posterior import PlaceMatch, posterior
 
 logger = logging.getLogger(__name__)
 
@@ -510,10 +512,10 @@ class EnvironmentLocalizer:
 
 # --------------------------------------------------------------------------------------
 # FAB-MAP coupling: one place per cluster, exact fine step on the members
-def _fabmap_cls():
-    from .fabmap import FabMap  # lazy: keeps numba out of descriptor-only use
+def _place_map_cls():
+    from .place_map import PlaceMap  # lazy: keeps numba out of descriptor-only use
 
-    return FabMap
+    return PlaceMap
 
 
 def _members_csr(labels, n):
@@ -526,7 +528,8 @@ def _members_csr(labels, n):
     return lab, indptr, order
 
 
-def build_cluster_fabmap(tree, observations, labels, *, training=None, **fabmap_kwargs):
+def build_cluster_fabmap(tree, observations, labels, *, training=None, variant="fabmap1",
+                         **fabmap_kwargs):
     """A FAB-MAP with one place per cluster, its model built from all member images.
 
     Place a (cluster a after relabelling labels to 0..n_c-1 in increasing order) is created
@@ -544,19 +547,20 @@ def build_cluster_fabmap(tree, observations, labels, *, training=None, **fabmap_
         Cluster of each image (any integers >= 0; -1 = in no cluster, not added).
     training : array-like of {0, 1}, shape (n_t, V), optional
         Passed to ``add_training`` (needed for ``new_place="sampled"``).
+    variant : {"fabmap1", "fabmap2", "lut", "fbo"}, default="fabmap1"
+        Place-map variant (:func:`fabplace.maps.make_map`); FabMap2 ORs the members' words.
     **fabmap_kwargs
-        Passed to :class:`fabplace.fabmap.FabMap` (detector model, model, new_place, ...).
+        Passed to the variant's class (detector model, model, new_place, ...).
 
     Returns
     -------
-    FabMap
-        With n_c places.
+    PlaceMap
+        Of the variant, with n_c places.
     """
-    from .chow_liu import _check_binary
+    from .maps import make_map
 
-    FabMap = _fabmap_cls()
-    fm = FabMap(tree, **fabmap_kwargs)
-    Z = _check_binary(observations, name="observations", n_words=fm.n_words)
+    fm = make_map(variant, tree, **fabmap_kwargs)
+    Z = fm.check_observations(observations, name="observations", allow_1d=False)
     if Z.shape[0] == 0:
         raise ValueError("observations is empty; a cluster map needs at least one image")
     _, indptr, order = _members_csr(labels, Z.shape[0])
@@ -568,15 +572,6 @@ def build_cluster_fabmap(tree, observations, labels, *, training=None, **fabmap_
     if training is not None:
         fm.add_training(training)
     return fm
-
-
-def _restricted_log_likelihood(fabmap, Z, places):
-    """log p(Z | L_i) for the listed places only, shape (n_q, len(places)).
-
-    Uses the map's own (private) kernel, so values are identical to ``fabmap.compare``.
-    """
-    models = np.ascontiguousarray(fabmap.location_models_[places])
-    return fabmap._kernel(Z, models)
 
 
 @dataclass(frozen=True, eq=False)
@@ -664,15 +659,18 @@ class HierarchicalFabMap:
 
     Parameters
     ----------
-    cluster_fabmap : FabMap
-        One place per cluster (e.g. from :func:`build_cluster_fabmap`); place a = cluster a
-        after relabelling ``labels`` to 0..n_c-1 in increasing order. Its new-place model
-        (and its training samples, for "sampled") gives the new-place column, and its
-        ``smoothing`` the posterior smoothing.
-    members : FabMap or array-like of {0, 1}, shape (N, V)
-        The member places: a FabMap whose place j is map image j, or the observations of the
-        N images (then a FabMap of one-image places is built with the cluster map's tree and
-        detector model). Its observation model must be the cluster map's.
+    cluster_fabmap : PlaceMap
+        A place map of any variant (FabMap, FabMap2, FabMapLUT, FabMapFBO) with one place per
+        cluster (e.g. from :func:`build_cluster_fabmap`); place a = cluster a after
+        relabelling ``labels`` to 0..n_c-1 in increasing order. Its new-place model (and its
+        training samples, for "sampled") gives the new-place column, and its ``smoothing``
+        the posterior smoothing.
+    members : PlaceMap or array-like of {0, 1}, shape (N, V)
+        The member places: a place map whose place j is map image j, or the observations of
+        the N images (then a map of one-image places of the cluster map's variant and
+        settings is built, :meth:`~fabplace.place_map.PlaceMap.empty_like`). It must be the
+        same observation model on the same score scale
+        (:meth:`~fabplace.place_map.PlaceMap.same_model_as`).
     labels : array-like of int, shape (N,)
         Cluster of each image (-1 = in no cluster: never evaluated).
     top_k : int >= 1, default=1
@@ -683,29 +681,27 @@ class HierarchicalFabMap:
     Coarse: log-likelihoods of the query under every cluster place and the new place; the
     top-K clusters by likelihood (= by posterior under the uniform prior; ties -> the cluster
     with the smaller first image). Fine: the exact FAB-MAP log-likelihood against only the
-    member places of those clusters. With singleton clusters and top_k = n_c the scores
-    equal the flat ``FabMap.compare`` of the member map.
+    member places of those clusters (the maps' ``log_likelihood(Z, places)``; under FabMapFBO
+    the bail-out then runs among those members). With singleton clusters and top_k = n_c the
+    scores equal the flat ``compare`` of the member map. All scores carry the variant's
+    per-query constant (:mod:`fabplace.place_map`), which the posteriors ignore.
     """
 
     def __init__(self, cluster_fabmap, members, labels, *, top_k=1):
-        FabMap = _fabmap_cls()
-        if not isinstance(cluster_fabmap, FabMap):
-            raise TypeError(f"cluster_fabmap must be a FabMap; got {type(cluster_fabmap).__name__}")
+        PlaceMap = _place_map_cls()
+        if not isinstance(cluster_fabmap, PlaceMap):
+            raise TypeError("cluster_fabmap must be a place map (FabMap, FabMap2, FabMapLUT or "
+                            f"FabMapFBO); got {type(cluster_fabmap).__name__}")
         self.top_k = _check_top_k(top_k)
         cf = cluster_fabmap
-        if isinstance(members, FabMap):
+        if isinstance(members, PlaceMap):
             mf = members
         else:
-            from .chow_liu import _check_binary
-
-            Z = _check_binary(members, name="members", n_words=cf.n_words)
+            Z = cf.check_observations(members, name="members", allow_1d=False)
             # new_place=None: the member map's new place is never used (the cluster map's is)
-            mf = FabMap(cf.tree, p_obs_given_exists=cf.p_obs_given_exists,
-                        p_obs_given_absent=cf.p_obs_given_absent, model=cf.model,
-                        new_place=None, smoothing=cf.smoothing)
+            mf = cf.empty_like(new_place=None)
             mf.add(Z)
-        if mf.n_words != cf.n_words or not np.array_equal(mf._tables, cf._tables) \
-                or not np.array_equal(mf._kernel_parent, cf._kernel_parent):
+        if not mf.same_model_as(cf):
             raise ValueError("the member map and the cluster map use different observation "
                              "models (tree, detector probabilities or model); build both from "
                              "the same tree and parameters")
@@ -723,7 +719,7 @@ class HierarchicalFabMap:
         reuse = sizes == 1
         if reuse.any():
             idx = np.flatnonzero(reuse)
-            same = np.all(cf.location_models_[idx] == mf.location_models_[first[idx]], axis=1)
+            same = np.all(cf.place_models(idx) == mf.place_models(first[idx]), axis=1)
             reuse[idx] = same
         self.cluster_fabmap = cf
         self.member_fabmap = mf
@@ -756,10 +752,7 @@ class HierarchicalFabMap:
         -------
         HierarchicalComparison
         """
-        from .chow_liu import _check_binary
-
-        Z = _check_binary(Z, name="Z", allow_1d=True, n_words=self.cluster_fabmap.n_words)
-        return self._compare(Z)[0]
+        return self._compare(self.cluster_fabmap.check_observations(Z))[0]
 
     def _compare(self, Z):
         """Scores plus the log prior used (0 = live hypothesis, -inf = not evaluated)."""
@@ -788,7 +781,7 @@ class HierarchicalFabMap:
         for a in np.flatnonzero(chosen.any(axis=0) & ~self._reuse):
             sel = np.flatnonzero(chosen[:, a])
             mem = self._order[self._indptr[a]:self._indptr[a + 1]]
-            scores[sel[:, None], 1 + mem[None, :]] = _restricted_log_likelihood(mf, Z[sel], mem)
+            scores[sel[:, None], 1 + mem[None, :]] = mf.log_likelihood(Z[sel], places=mem)
             evaluated[sel[:, None], mem[None, :]] = True
             n_eval[sel] += mem.size
         place_sc = np.where(evaluated, scores[:, 1:], -np.inf)
@@ -822,17 +815,15 @@ class HierarchicalFabMap:
         -------
         HierarchicalMatch
         """
-        from .chow_liu import _check_binary
-
-        Z = _check_binary(z, name="z", allow_1d=True, n_words=self.cluster_fabmap.n_words)
+        Z = self.cluster_fabmap.check_observations(z, name="z")
         if Z.shape[0] != 1:
             raise ValueError(f"z must be one observation of shape ({Z.shape[1]},); got "
                              f"{Z.shape[0]} rows (use compare_hierarchical for many)")
         r, log_prior = self._compare(Z)
-        ll = r.log_likelihood[0]
-        lp = log_prior[0]
-        match = PlaceMatch(log_likelihood=ll, log_posterior=log_posterior(ll, lp),
-                           posterior=posterior(ll, lp, smoothing=self.cluster_fabmap.smoothing))
+        from .place_map import place_match
+
+        match = place_match(r.log_likelihood[0], log_prior[0],
+                            smoothing=self.cluster_fabmap.smoothing)
         return HierarchicalMatch(place=int(r.place[0]), probability=float(r.probability[0]),
                                  cluster=int(r.cluster[0]), clusters=r.clusters[0],
                                  n_place_evaluations=int(r.n_place_evaluations[0]), match=match)

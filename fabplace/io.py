@@ -181,6 +181,21 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_kwargs):
         raise
 
 
+def atomic_write_text(path: str | os.PathLike, text: str, *, encoding: str = "utf-8") -> Path:
+    """Write ``text`` to ``path`` atomically (see :func:`atomic_write`).
+
+    Line ends are written as they are in ``text`` (no ``\\n`` translation).
+
+    Returns
+    -------
+    Path
+        ``path``.
+    """
+    with atomic_write(path, "w", encoding=encoding, newline="") as fh:
+        fh.write(text)
+    return Path(path)
+
+
 def peek_header(path) -> dict:
     """The JSON header of a fabplace ``.npz`` without loading its arrays.
 

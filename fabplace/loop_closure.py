@@ -49,11 +49,10 @@ import numpy as np
 from scipy.special import logsumexp
 
 from .exceptions import FormatError
-from .fabmap import FabMap
 from .features import Features
 from .geometry import GeometricCheck, verify_pair
 from .io import load_npz, save_npz
-from .posterior import log_posterior, posterior
+from .place_map import PlaceMap, place_match
 from .verification_store import VerificationStore
 
 logger = logging.getLogger(__name__)
@@ -140,8 +139,9 @@ class LoopClosureDetector:
 
     Parameters
     ----------
-    fabmap : FabMap
-        The inference engine; its map is filled by the detector (places = frames older
+    fabmap : PlaceMap
+        The inference engine (any variant: FabMap, FabMap2, FabMapLUT, FabMapFBO); its map is
+        filled by the detector (places = frames older
         than the window). Pass an empty map (training data may already be added).
     window : int, default 40
         The most recent ``window`` frames are not hypotheses yet.
@@ -203,7 +203,7 @@ class LoopClosureDetector:
 
     def __init__(
         self,
-        fabmap: FabMap,
+        fabmap: PlaceMap,
         *,
         window: int = 40,
         threshold: float = 0.98,
@@ -467,9 +467,9 @@ class LoopClosureDetector:
             log_prior = self._motion_log_prior(n_places)
         else:
             log_prior = None
-        lp_in = None if log_prior is None else log_prior[None, :]
-        log_post = log_posterior(loglik[None, :], lp_in)[0]
-        probs = posterior(loglik[None, :], lp_in, smoothing=self.fabmap.smoothing)[0]
+        # the posterior step of PlaceMap.localize, on the fused / sequence scores
+        match = place_match(loglik, log_prior, smoothing=self.fabmap.smoothing)
+        log_post, probs = match.log_posterior, match.posterior
         self._prev_log_post = log_post
         if n_places > 0:
             best = int(np.argmax(log_post[1:]))
@@ -612,7 +612,7 @@ class LoopClosureDetector:
         return arrays, params
 
     @classmethod
-    def from_state(cls, arrays: dict, params: dict, fabmap: FabMap, *,
+    def from_state(cls, arrays: dict, params: dict, fabmap: PlaceMap, *,
                    verification_store_path: str | os.PathLike | None = None) -> "LoopClosureDetector":
         """Rebuild a detector from :meth:`get_state`.
 
@@ -765,7 +765,7 @@ class LoopClosureDetector:
         return save_npz(path, STATE_KIND, arrays, format_version=STATE_VERSION, params=params)
 
     @classmethod
-    def load_state(cls, path: str | os.PathLike, fabmap: FabMap, *,
+    def load_state(cls, path: str | os.PathLike, fabmap: PlaceMap, *,
                    verification_store_path: str | os.PathLike | None = None) -> "LoopClosureDetector":
         """Read a state written by :meth:`save_state`; see :meth:`from_state`.
 

@@ -10,7 +10,39 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
-__all__ = ["log_posterior", "smooth", "posterior", "log_odds", "PlaceMatch"]
+__all__ = ["log_posterior", "smooth", "posterior", "smoothed_posterior", "log_odds", "top_k", "PlaceMatch"]
+
+
+def top_k(values: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the ``k`` largest values, largest first, ties by lower index.
+
+    Parameters
+    ----------
+    values : ndarray, shape (n,)
+    k : int
+        At least 0; all ``n`` when ``k >= n``.
+
+    Returns
+    -------
+    ndarray of int64, shape (min(k, n),)
+        The same answer as ``np.argsort(-values, kind="stable")[:k]``, in O(n + k log k)
+        instead of O(n log n): a map grows by one place per frame, so a full sort per frame
+        would dominate long runs.
+    """
+    values = np.asarray(values)
+    if values.ndim != 1:
+        raise ValueError(f"values must be 1-D, got shape {values.shape}")
+    k = int(k)
+    if k < 0:
+        raise ValueError(f"k must be >= 0, got {k}")
+    n = values.size
+    if n <= k:
+        return np.argsort(-values, kind="stable")
+    if k == 0:
+        return np.zeros(0, dtype=np.int64)
+    kth = np.partition(values, n - k)[n - k]  # the k-th largest value
+    cand = np.flatnonzero(values >= kth)  # ascending indices: ties stay in index order
+    return cand[np.argsort(-values[cand], kind="stable")][:k]
 
 
 def _as_log_array(x, name):
@@ -127,11 +159,31 @@ def posterior(log_likelihood, log_prior=None, *, smoothing=0.99) -> np.ndarray:
     ndarray of float64, same shape; rows sum to 1.
     """
     factor = _check_factor(smoothing)
-    lp = log_posterior(log_likelihood, log_prior)
-    p = np.exp(lp)
+    return smoothed_posterior(log_posterior(log_likelihood, log_prior), log_prior,
+                              smoothing=factor)
+
+
+def smoothed_posterior(log_post, log_prior=None, *, smoothing=0.99) -> np.ndarray:
+    """:func:`posterior` from an already computed :func:`log_posterior` (no second pass).
+
+    Parameters
+    ----------
+    log_post : ndarray of float64, shape (n_hyp,) or (n_query, n_hyp)
+        ``log_posterior(log_likelihood, log_prior)``.
+    log_prior : array-like of float, optional
+        The prior given to :func:`log_posterior` (it marks the impossible hypotheses).
+    smoothing : float in [0, 1], default=0.99
+
+    Returns
+    -------
+    ndarray of float64, same shape; equal bit for bit to ``posterior(log_likelihood,
+    log_prior, smoothing=smoothing)``.
+    """
+    factor = _check_factor(smoothing)
+    p = np.exp(log_post)
     if log_prior is None or p.size == 0:
         return smooth(p, factor)
-    _, prior = _joint(log_likelihood, log_prior)
+    prior = np.broadcast_to(np.asarray(log_prior, dtype=np.float64), p.shape)
     live = prior > -np.inf
     n_live = live.sum(axis=-1, keepdims=True)
     return np.where(live, p * factor + (1.0 - factor) / np.maximum(n_live, 1), 0.0)

@@ -6,6 +6,8 @@ any global descriptor of :mod:`fabplace.descriptors` (``colour``, ``edge``, ``gi
 """
 from __future__ import annotations
 
+from .validation import check_choice
+
 #: Presets offered by name on the command line (any valid combination also works).
 OBSERVATION_PRESETS: dict[str, str] = {
     "bow": "visual words only (FAB-MAP's classic observation)",
@@ -31,8 +33,17 @@ PRESET_DESCRIPTOR_PARAMS: dict[str, dict] = {
     "fs": {"k1": 8, "n_rows": 16},
 }
 
-#: Binarisation modes of :class:`fabplace.binarize.DescriptorBinarizer`.
-BINARIZATION_MODES = ("quantile_onehot", "median", "nonzero")
+
+
+def __getattr__(name: str):
+    # BINARIZATION_MODES is binarize.MODES (one definition, in the lower module); it is
+    # resolved on first access because importing binarize loads scikit-learn (seconds),
+    # and this module must stay cheap to import (CLI choices, presets listing).
+    if name == "BINARIZATION_MODES":
+        from .binarize import MODES
+
+        return MODES
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
 
 
 def parse_observations(spec: str) -> tuple[bool, list[str]]:
@@ -70,12 +81,11 @@ def make_groups(names, *, binarization: str = "quantile_onehot", n_bins: int = 4
     names = list(names)
     if not names:
         return []
-    from .binarize import DescriptorBinarizer
+    from .binarize import MODES, DescriptorBinarizer
     from .descriptors import make_descriptor
     from .encoder import DescriptorGroup
 
-    if binarization not in BINARIZATION_MODES:
-        raise ValueError(f"binarization must be one of {BINARIZATION_MODES}, got {binarization!r}")
+    check_choice("binarization", binarization, MODES)
     descriptor_params = {**PRESET_DESCRIPTOR_PARAMS, **(descriptor_params or {})}
     return [
         DescriptorGroup(make_descriptor(n, **descriptor_params.get(n, {})),

@@ -15,7 +15,6 @@ stores, and loading takes milliseconds.
 from __future__ import annotations
 
 import logging
-import numbers
 import os
 from pathlib import Path
 from typing import Any, Iterable
@@ -23,11 +22,11 @@ from typing import Any, Iterable
 import numpy as np
 import scipy.sparse as sp
 from sklearn.base import BaseEstimator
-from sklearn.utils import check_random_state
 
 from . import io as _io
 from .exceptions import FormatError, NotFittedError
 from .threads import limit_threads
+from .validation import check_choice, check_int, check_random_state, jsonable_random_state
 
 logger = logging.getLogger(__name__)
 
@@ -185,14 +184,6 @@ def _k_majority(
         prev = labels
     labels, dists = _hamming_nearest(x64, centres)
     return centres, labels, int(dists.sum()), n_iter
-
-
-def _check_int_param(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an integer; got {value!r}")
-    if value < low:
-        raise ValueError(f"{name} must be >= {low}; got {value}")
-    return int(value)
 
 
 # ----------------------------------------------------------------------------- k-means tree
@@ -506,18 +497,16 @@ class Vocabulary(BaseEstimator):
         TypeError
             A dtype that does not fit the metric.
         """
-        k = _check_int_param("n_words", self.n_words, 1)
-        max_desc = _check_int_param("max_descriptors", self.max_descriptors, 1)
-        batch_size = _check_int_param("batch_size", self.batch_size, 1)
-        max_iter = _check_int_param("max_iter", self.max_iter, 1)
-        n_init = _check_int_param("n_init", self.n_init, 1)
-        if self.metric not in _METRICS:
-            raise ValueError(f"metric must be one of {_METRICS}; got {self.metric!r}")
-        if self.algorithm not in _ALGORITHMS:
-            raise ValueError(f"algorithm must be one of {_ALGORITHMS}; got {self.algorithm!r}")
+        k = check_int("n_words", self.n_words, 1)
+        max_desc = check_int("max_descriptors", self.max_descriptors, 1)
+        batch_size = check_int("batch_size", self.batch_size, 1)
+        max_iter = check_int("max_iter", self.max_iter, 1)
+        n_init = check_int("n_init", self.n_init, 1)
+        check_choice("metric", self.metric, _METRICS)
+        check_choice("algorithm", self.algorithm, _ALGORITHMS)
         branching = None
         if self.branching is not None:
-            branching = _check_int_param("branching", self.branching, 2)
+            branching = check_int("branching", self.branching, 2)
         if max_desc < k:
             raise ValueError(
                 f"max_descriptors ({max_desc}) must be >= n_words ({k}): cannot fit more "
@@ -804,11 +793,8 @@ class Vocabulary(BaseEstimator):
     # ------------------------------------------------------------------ persistence
     def _json_params(self) -> dict[str, Any]:
         params = self.get_params()
-        rs = params.get("random_state")
-        if not (rs is None or (isinstance(rs, numbers.Integral) and not isinstance(rs, bool))):
-            params["random_state"] = None  # an RNG object is not JSON; the words are what matter
-        elif rs is not None:
-            params["random_state"] = int(rs)
+        # an RNG object is not JSON and is dropped silently: the words are what matter
+        params["random_state"] = jsonable_random_state(params.get("random_state"), warn=False)
         return params
 
     def save(self, path: str | os.PathLike) -> Path:

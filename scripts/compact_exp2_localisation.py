@@ -17,6 +17,7 @@ import compact_common as cc  # noqa: I001  (sets the thread limits before numpy)
 
 import numpy as np
 
+from fabplace.evaluation.metrics import cluster_hit_rate, frame_error, top1_accuracy
 from fabplace.hierarchical import HierarchicalLocalizer, brute_force_localize
 
 NAME = "compact_exp2_localisation"
@@ -29,26 +30,30 @@ def evaluate(p, Xm, Xq, metric, nc, cache, dn, *, method="spectral", timing=True
         r = brute_force_localize(Xq, Xm, metric)
         row.update(method="brute force", n_c=p.n_map, clustering_s=0.0)
         row["latency_us"] = cc.latency_us(lambda q: brute_force_localize(q, Xm, metric), Xq) if timing else np.nan
-        err = cc.frame_error(p.map_frames[r.map_index], p)
-        row.update(accuracy=cc.accuracy(r.map_index, p.gt), accuracy_alt=cc.accuracy(r.map_index, p.gt_alt),
+        err = frame_error(p.map_frames[r.map_index], p.strict_ground_truth, p.map_frames)
+        row.update(accuracy=top1_accuracy(r.map_index, p.ground_truth),
+                   accuracy_alt=top1_accuracy(r.map_index, p.alt_ground_truth),
                    cluster_hit=np.nan, median_err_frames=float(np.median(err)),
                    median_err_coarse_frames=np.nan, mean_n_eval=float(r.n_distance_evaluations.mean()),
-                   accuracy_top3=cc.accuracy(r.map_index, p.gt), cluster_hit_top3=np.nan,
+                   accuracy_top3=top1_accuracy(r.map_index, p.ground_truth), cluster_hit_top3=np.nan,
                    mean_n_eval_top3=float(p.n_map))
         return row
     cm, sec = cc.cached_compact_map(Xm, nc, method=method, metric=metric, cache_dir=cache,
                                     tag=f"{p.short}_{dn}", positions=p.map_frames[:, None].astype(float))
     loc1, loc3 = HierarchicalLocalizer(cm, top_k=1), HierarchicalLocalizer(cm, top_k=3)
     r1, r3 = loc1.localize(Xq), loc3.localize(Xq)
-    err = cc.frame_error(p.map_frames[r1.map_index], p)
-    err_c = cc.frame_error(cm.cluster_positions[r1.clusters[:, 0], 0], p)
+    err = frame_error(p.map_frames[r1.map_index], p.strict_ground_truth, p.map_frames)
+    err_c = frame_error(cm.cluster_positions[r1.clusters[:, 0], 0], p.strict_ground_truth, p.map_frames)
     row.update(method=method, n_c=nc, clustering_s=sec,
                latency_us=cc.latency_us(loc1.localize, Xq) if timing else np.nan,
-               accuracy=cc.accuracy(r1.map_index, p.gt), accuracy_alt=cc.accuracy(r1.map_index, p.gt_alt),
-               cluster_hit=cc.cluster_hit(r1, cm, p.gt), median_err_frames=float(np.median(err)),
+               accuracy=top1_accuracy(r1.map_index, p.ground_truth),
+               accuracy_alt=top1_accuracy(r1.map_index, p.alt_ground_truth),
+               cluster_hit=cluster_hit_rate(r1.clusters, cm.labels, p.ground_truth),
+               median_err_frames=float(np.median(err)),
                median_err_coarse_frames=float(np.median(err_c)),
                mean_n_eval=float(r1.n_distance_evaluations.mean()),
-               accuracy_top3=cc.accuracy(r3.map_index, p.gt), cluster_hit_top3=cc.cluster_hit(r3, cm, p.gt),
+               accuracy_top3=top1_accuracy(r3.map_index, p.ground_truth),
+               cluster_hit_top3=cluster_hit_rate(r3.clusters, cm.labels, p.ground_truth),
                mean_n_eval_top3=float(r3.n_distance_evaluations.mean()))
     return row
 

@@ -48,7 +48,7 @@ def true_envs(p, envs):
     ok = np.zeros((p.n_query, len(envs)), dtype=bool)
     for e, (_, ds, cols) in enumerate(envs):
         if ds == p.name:
-            ok[:, e] = p.gt_alt[:, cols].any(axis=1) if p.name == "lip6-outdoor" else True
+            ok[:, e] = p.alt_ground_truth[:, cols].any(axis=1) if p.name == "lip6-outdoor" else True
     return ok
 
 
@@ -99,14 +99,14 @@ def main(argv=None):
                         for i_local, i in enumerate(range(qs.start, qs.stop)):
                             name, ds, cols = envs[env[i]]
                             if ds == p.name:
-                                loc_ok[i] = p.gt[i_local, cols[res.result.map_index[i]]]
+                                loc_ok[i] = p.ground_truth[i_local, cols[res.result.map_index[i]]]
                         # the environment known: localise in the query's (first) true environment
                         first_true = np.argmax(ok_env[qs], axis=1)
                         for e in np.unique(first_true):
                             m = np.flatnonzero(first_true == e)
                             r = HierarchicalLocalizer(maps[e], top_k=1).localize(Q[qs][m])
                             cols = envs[e][2]
-                            known_ok[qs.start + m] = p.gt[m, cols[r.map_index]]
+                            known_ok[qs.start + m] = p.ground_truth[m, cols[r.map_index]]
                     row = {"setting": setting, "descriptor": dn, "metric": metric,
                            "n_c_per_map": "N (all images)" if nc is None else nc,
                            "n_maps": len(envs), "reps_compared": int(sum(m.n_clusters for m in maps))}

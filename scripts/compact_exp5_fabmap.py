@@ -19,6 +19,8 @@ import compact_common as cc  # noqa: I001  (sets the thread limits before numpy)
 import numpy as np
 
 from fabplace.config import DEFAULT_CONFIG
+from fabplace.evaluation.cached_stages import bow_observations
+from fabplace.evaluation.metrics import cluster_hit_rate, frame_error
 from fabplace.evaluation.protocol import build_fabmap, traverse_metrics
 from fabplace.hierarchical import HierarchicalFabMap, build_cluster_fabmap
 from fabplace.training import load_models
@@ -36,12 +38,12 @@ def fabmap_kwargs(config):
 
 
 def scores(ll, p, smoothing):
-    m = traverse_metrics(ll, p.gt, smoothing=smoothing, threshold=THRESHOLD)
-    a = traverse_metrics(ll, p.gt_alt, smoothing=smoothing, threshold=THRESHOLD)
+    m = traverse_metrics(ll, p.ground_truth, smoothing=smoothing, threshold=THRESHOLD)
+    a = traverse_metrics(ll, p.alt_ground_truth, smoothing=smoothing, threshold=THRESHOLD)
     return {"accuracy": m["accuracy"], "recall_at_100p": m["recall_at_100_precision"],
             "average_precision": m["average_precision"], "median_log10_conf": m["median_log10_confidence"],
             "accuracy_alt": a["accuracy"], "recall_at_100p_alt": a["recall_at_100_precision"],
-            "best": m["_best"]}
+            "best": m.best}
 
 
 def main(argv=None):
@@ -54,14 +56,14 @@ def main(argv=None):
     protos = [cc.load_protocol(n, args.data) for n in names]
     rows = []
     for p in protos:
-        Zm = cc.bow_observations(p.map_paths, args.cache, tag=f"{p.short}_map", jobs=args.jobs)
-        Zq = cc.bow_observations(p.query_paths, args.cache, tag=f"{p.short}_query", jobs=args.jobs)
+        Zm = bow_observations(p.map_images, args.cache, tag=f"{p.short}_map", jobs=args.jobs)
+        Zq = bow_observations(p.query_images, args.cache, tag=f"{p.short}_query", jobs=args.jobs)
         D, _ = cc.protocol_descriptors(p, args.cache, jobs=args.jobs)
         flat = build_fabmap(models.tree, config)
         flat.add(Zm, frame_ids=list(range(p.n_map)))
         ll = flat.compare(Zq)
         s = scores(ll, p, smoothing)
-        err = cc.frame_error(p.map_frames[s.pop("best")], p)
+        err = frame_error(p.map_frames[s.pop("best")], p.strict_ground_truth, p.map_frames)
         rows.append({"dataset": p.name, "method": "flat FAB-MAP", "clusters_from": "", "n_c": p.n_map,
                      "top_k": "", "N": p.n_map, **s, "median_err_frames": float(np.median(err)),
                      "cluster_hit": np.nan, "mean_place_evals": float(p.n_map),
@@ -78,13 +80,11 @@ def main(argv=None):
                     comp = hf.compare_hierarchical(Zq)
                     s = scores(comp.log_likelihood, p, smoothing)
                     best = s.pop("best")
-                    err = cc.frame_error(p.map_frames[best], p)
-                    hit = np.array([np.isin(comp.clusters[i], cm.labels[p.gt[i]]).any()
-                                    for i in range(p.n_query)])
+                    err = frame_error(p.map_frames[best], p.strict_ground_truth, p.map_frames)
                     rows.append({"dataset": p.name, "method": "hierarchical FAB-MAP",
                                  "clusters_from": f"spectral on {source} (cosine)", "n_c": cm.n_clusters,
                                  "top_k": k, "N": p.n_map, **s, "median_err_frames": float(np.median(err)),
-                                 "cluster_hit": float(hit.mean()),
+                                 "cluster_hit": cluster_hit_rate(comp.clusters, cm.labels, p.ground_truth),
                                  "mean_place_evals": float(comp.n_place_evaluations.mean()),
                                  "latency_us": cc.latency_us(hf.compare_hierarchical, Zq),
                                  "clustering_s": sec})

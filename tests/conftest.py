@@ -8,6 +8,13 @@ tree). Each test sets its own ``max_examples``.
 
 The fuzz tests (``tests/test_fuzz_*.py``) report every generated case to the session
 fixture ``fuzz_check``; the terminal summary prints how many ran and how long they took.
+
+Oracle tests (``@pytest.mark.oracle``, optionally naming the fixture files they read) compare
+against openFABMAP's outputs in the vendored ``tests/data/openfabmap-fixture``. The fixture is
+part of the repository, so an oracle is never legitimately skipped: a missing fixture file, or
+any other skip of an oracle test, is reported as a failure, unless the environment variable
+``FABPLACE_ALLOW_ORACLE_SKIP=1`` is set (for a packaged copy of the tests without data).
+Shared helpers (paths, random trees and observations, fuzz damage) are in ``helpers.py``.
 """
 from __future__ import annotations
 
@@ -71,6 +78,45 @@ class FuzzCheck:
             return None
         finally:
             self.seconds[test] += time.perf_counter() - t0
+
+
+ORACLE_SKIP_OPT_OUT = "FABPLACE_ALLOW_ORACLE_SKIP"
+
+
+def _oracle_skip_allowed() -> bool:
+    return os.environ.get(ORACLE_SKIP_OPT_OUT, "").strip().lower() in {"1", "true", "yes"}
+
+
+@pytest.hookimpl(tryfirst=True)
+def pytest_runtest_setup(item):
+    """Skip an oracle test whose fixture files are missing (a failure, see the makereport hook)."""
+    markers = list(item.iter_markers("oracle"))  # module- and function-level marks together
+    if not markers:
+        return
+    from helpers import OPENFABMAP_FIXTURE
+
+    wanted = dict.fromkeys(["tree.npy", *(name for m in markers for name in m.args)])
+    missing = [name for name in wanted if not (OPENFABMAP_FIXTURE / name).is_file()]
+    if missing:
+        pytest.skip(f"openFABMAP fixture files {missing} not found in {OPENFABMAP_FIXTURE}")
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_makereport(item, call):
+    """Turn the skip of an ``oracle`` test into a failure, unless explicitly allowed.
+
+    A skipped oracle looks like a pass in a summary line; since the fixture is vendored, a
+    skip means a broken clone or a broken test, and the run must say so.
+    """
+    outcome = yield
+    report = outcome.get_result()
+    if (report.skipped and not hasattr(report, "wasxfail")
+            and item.get_closest_marker("oracle") is not None and not _oracle_skip_allowed()):
+        reason = report.longrepr[2] if isinstance(report.longrepr, tuple) else str(report.longrepr)
+        report.outcome = "failed"
+        report.longrepr = (f"oracle test skipped ({reason}); the openFABMAP fixture is vendored "
+                           f"in tests/data, so this is a failure. Set {ORACLE_SKIP_OPT_OUT}=1 to "
+                           f"allow oracle skips.")
 
 
 _FUZZ = FuzzCheck()

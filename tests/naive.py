@@ -162,3 +162,51 @@ def fabmap_loglik_numpy(Z, parent_self, tables, models):
         with np.errstate(divide="ignore"):
             out[k] = np.log(t0 * (1.0 - models) + t1 * models).sum(axis=1)
     return out
+
+
+def place_loglik_bruteforce(z, place_obs, tree, *, pzge, pzgne, model="chow_liu"):
+    """log p(z | L) for a place seen once as ``place_obs`` (None = mean-field new place).
+
+    The place's location model is :func:`location_model_bruteforce` from the tree's
+    marginals; the mean-field new place uses the marginals themselves (ALGORITHMS.md 11).
+    """
+    V = len(z)
+    pzge, pzgne = [pzge] * V, [pzgne] * V
+    prior = tree.p_
+    pi = prior if place_obs is None else location_model_bruteforce(prior, [place_obs], pzge, pzgne)
+    return fabmap_loglik_bruteforce(z, pi, parent=tree.parent_, p=tree.p_,
+                                    c1=tree.p_given_parent_present_, c0=tree.p_given_parent_absent_,
+                                    pzge=pzge, pzgne=pzgne, model=model)
+
+
+def fabmap_posteriors_bruteforce(Z, tree, *, places=None, training=None, pzge=0.39, pzgne=0.005,
+                                 model="chow_liu", smoothing=0.99):
+    """Smoothed posteriors over [new place, places] for each row of Z, one term at a time.
+
+    ``places=None`` is openFABMAP's "all" mode: row i is compared with rows 0..i-1 of Z (the
+    rest of its row is 0; n_places = n_query, as in openFABMAP's outputs). ``training`` rows give the sampled new place (the mean over all
+    of them, in probability); None gives the mean-field new place. Smoothing as openFABMAP:
+    p = smoothing * softmax(loglik) + (1 - smoothing) / n_hypotheses.
+
+    Returns
+    -------
+    ndarray of float64, shape (n_query, 1 + n_places)
+    """
+    Z = np.asarray(Z)
+    n = Z.shape[0]
+    out = np.zeros((n, 1 + (n if places is None else len(places))))
+    for i, z in enumerate(Z):
+        refs = Z[:i] if places is None else places
+        if training is None:
+            new = place_loglik_bruteforce(z, None, tree, pzge=pzge, pzgne=pzgne, model=model)
+        else:
+            terms = [place_loglik_bruteforce(z, t, tree, pzge=pzge, pzgne=pzgne, model=model)
+                     for t in training]
+            top = max(terms)
+            new = top + math.log(sum(math.exp(t - top) for t in terms) / len(terms))
+        ll = [new] + [place_loglik_bruteforce(z, r, tree, pzge=pzge, pzgne=pzgne, model=model)
+                      for r in refs]
+        top = max(ll)
+        w = [math.exp(v - top) for v in ll]
+        out[i, : len(ll)] = [smoothing * x / sum(w) + (1.0 - smoothing) / len(ll) for x in w]
+    return out

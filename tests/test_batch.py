@@ -4,7 +4,6 @@ The openFABMAP fixture is the oracle: the CLI, fed the fixture's test matrix and
 openFABMAP's own posteriors.
 """
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -22,18 +21,14 @@ from fabplace.openfabmap_io import (
     write_chow_liu_tree,
 )
 from fabplace.posterior import posterior
-
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "openfabmap-fixture"
-needs_fixture = pytest.mark.skipif(not (FIXTURE / "tree.npy").exists(),
-                                   reason=f"openFABMAP fixture not found at {FIXTURE}")
+from helpers import OPENFABMAP_FIXTURE as FIXTURE
+from helpers import train_test_observations
+from naive import fabmap_posteriors_bruteforce
 
 
 @pytest.fixture(scope="module")
 def small():
-    rng = np.random.default_rng(3)
-    p = rng.uniform(0.05, 0.4, 12)
-    train = (rng.random((60, 12)) < p).astype(np.uint8)
-    test = (rng.random((9, 12)) < p).astype(np.uint8)
+    train, test = train_test_observations(3, 60, 9)
     test[5] = test[1]  # a revisit
     return ChowLiuTree().fit(train), train, test
 
@@ -138,10 +133,14 @@ def test_compare_to_map_equals_compare(small):
     np.testing.assert_array_equal(res.log_likelihood, fm.compare(test))
     assert fm.n_places == 20  # unchanged
     np.testing.assert_allclose(res.posterior, posterior(fm.compare(test), smoothing=fm.smoothing))
+    # and against the formulas term by term, not through FabMap.compare
+    ref = fabmap_posteriors_bruteforce(test, tree, places=train[:20], pzge=fm.p_obs_given_exists,
+                                       pzgne=fm.p_obs_given_absent, smoothing=fm.smoothing)
+    np.testing.assert_allclose(res.posterior, ref, rtol=0, atol=1e-12)
 
 
 # ------------------------------------------------------------------- CLI
-@needs_fixture
+@pytest.mark.oracle
 @pytest.mark.parametrize("run, pzgne", [("chowliu_meanfield", 0.0),
                                         ("chowliu_meanfield_pzgne0.005", 0.005)])
 def test_cli_reproduces_openfabmap_on_its_fixture(tmp_path, capsys, run, pzgne):
@@ -173,10 +172,14 @@ def test_cli_learns_the_tree_from_training_observations(tmp_path, small, capsys)
         assert main(["run", "--observations", str(tmp_path / "test.npy"), "--train-observations",
                      str(tmp_path / "train.npy"), "--variant", variant, "--out", str(tmp_path / variant),
                      "-q"]) == 0
-    expected = compare_sequence(FabMap(ChowLiuTree().fit(train)), test).posterior
+    # independent reference: the CLI's defaults (detector 0.39 / 0.005, mean-field new place,
+    # smoothing 0.99), each likelihood computed word by word from the learnt tree
+    expected = fabmap_posteriors_bruteforce(test, ChowLiuTree().fit(train))
+    assert expected.shape == (test.shape[0], test.shape[0] + 1)
     for variant in ("fabmap1", "fabmap2"):
         P = np.load(tmp_path / variant / "posteriors.npy")
         np.testing.assert_allclose(P, expected, rtol=0, atol=1e-10, err_msg=variant)
+    assert np.argmax(P[5]) == 1 + 1  # the revisit (row 5 = row 1) finds its place
 
 
 def test_cli_sampled_new_place_and_fixed_map(tmp_path, small, capsys):
@@ -190,6 +193,15 @@ def test_cli_sampled_new_place_and_fixed_map(tmp_path, small, capsys):
     P = np.load(tmp_path / "o" / "posteriors.npy")
     assert P.shape == (test.shape[0], 16)
     np.testing.assert_allclose(P.sum(axis=1), 1.0, atol=1e-12)
+    # 60 training rows < n_samples: the sampled new place averages over all of them, so the
+    # result is deterministic and equals the term-by-term reference
+    expected = fabmap_posteriors_bruteforce(test, ChowLiuTree().fit(train), places=train[:15],
+                                            training=train)
+    np.testing.assert_allclose(P, expected, rtol=0, atol=1e-10)
+    # the map rows are training rows, so the sampled new place competes with their own models:
+    # the answer differs from the mean-field one
+    assert not np.allclose(P, fabmap_posteriors_bruteforce(test, ChowLiuTree().fit(train),
+                                                           places=train[:15]), atol=1e-3)
     assert not (tmp_path / "o" / "results.txt").exists()  # the text layout is for sequences only
 
 
@@ -224,7 +236,7 @@ def test_cli_matrix_errors_are_clean(tmp_path, small, capsys):
     assert "bad.npy" in capsys.readouterr().err
 
 
-@needs_fixture
+@pytest.mark.oracle
 @pytest.mark.parametrize("variant", ["lut", "fbo"])
 def test_cli_variants_reproduce_openfabmap_lut_and_fbo(tmp_path, capsys, variant):
     write_chow_liu_tree(tmp_path / "tree.yml", ChowLiuTree.from_openfabmap(np.load(FIXTURE / "tree.npy")))

@@ -355,3 +355,4 @@ def test_estimate_detector_model_one_hot():
     assert (pe3, pa3) == (0.1, 1.0)
     with pytest.raises(ValueError, match="clip_exists"):
         estimate_detector_model(a, b, clip_exists=(0.9, 0.5))
+

@@ -1,14 +1,12 @@
 """Tests of the Fourier Signature (ALGORITHMS.md section 2)."""
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 from fabplace.descriptors.fourier import FourierSignature, estimate_shift, fourier_signature
 from fabplace.exceptions import ImageError
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from helpers import lip6_image
 
 
 def _synthetic(h=24, w=64, seed=0):
@@ -17,12 +15,7 @@ def _synthetic(h=24, w=64, seed=0):
 
 
 def _lip6():
-    folder = DATA / "lip6-outdoor" / "images"
-    if not folder.is_dir():
-        pytest.skip(f"shared dataset not found at {folder}")
-    from fabplace.images import read_image
-
-    return read_image(sorted(folder.iterdir())[5])
+    return lip6_image(5)
 
 
 def test_matches_brute_force_dft():

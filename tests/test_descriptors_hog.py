@@ -1,6 +1,5 @@
 """Tests of the panoramic and perspective HOG descriptors (ALGORITHMS.md section 3)."""
 import json
-from pathlib import Path
 
 import cv2
 import numpy as np
@@ -10,8 +9,7 @@ from fabplace.descriptors import hog as hog_module
 from fabplace.descriptors.hog import PanoramicHOG, PerspectiveHOG, panoramic_hog, perspective_hog
 from fabplace.descriptors.homomorphic import homomorphic_filter
 from fabplace.exceptions import FabplaceError, ImageError
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from helpers import lip6_image
 
 
 def _synthetic(h=24, w=40, seed=0):
@@ -20,12 +18,7 @@ def _synthetic(h=24, w=40, seed=0):
 
 
 def _lip6():
-    folder = DATA / "lip6-outdoor" / "images"
-    if not folder.is_dir():
-        pytest.skip(f"shared dataset not found at {folder}")
-    from fabplace.images import read_image
-
-    return read_image(sorted(folder.iterdir())[10])
+    return lip6_image(10)
 
 
 def _brute_force_hog(img, n_cells, n_bins, signed, interpolate, norm):

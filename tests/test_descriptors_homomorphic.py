@@ -1,13 +1,10 @@
 """Tests of the homomorphic filter (ALGORITHMS.md section 1)."""
-from pathlib import Path
-
 import numpy as np
 import pytest
 
 from fabplace.descriptors.homomorphic import homomorphic_filter, homomorphic_transfer
 from fabplace.exceptions import ImageError
-
-DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
+from helpers import lip6_image
 
 
 def _scene(h=48, w=64, seed=0):
@@ -19,12 +16,9 @@ def _scene(h=48, w=64, seed=0):
 
 
 def _lip6_grey():
-    folder = DATA / "lip6-outdoor" / "images"
-    if not folder.is_dir():
-        pytest.skip(f"shared dataset not found at {folder}")
-    from fabplace.images import read_image, to_grey
+    from fabplace.images import to_grey
 
-    return to_grey(read_image(sorted(folder.iterdir())[0]))
+    return to_grey(lip6_image(0))
 
 
 @pytest.mark.parametrize("kind", ["gaussian", "butterworth"])

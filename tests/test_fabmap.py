@@ -14,6 +14,7 @@ from fabplace.chow_liu import ChowLiuTree
 from fabplace.exceptions import FormatError, NotFittedError
 from fabplace.fabmap import FabMap
 from fabplace.posterior import log_posterior
+from helpers import random_obs, random_tree
 from naive import (
     fabmap_loglik_bruteforce,
     fabmap_loglik_numpy,
@@ -24,21 +25,6 @@ from naive import (
 )
 
 MODELS = ["chow_liu", "naive_bayes"]
-
-
-def random_tree(V, seed, *, lo=0.01, hi=0.99):
-    rng = np.random.default_rng(seed)
-    parent = random_tree_parents(V, rng)
-    p = rng.uniform(lo, hi, V)
-    c1 = rng.uniform(lo, hi, V)
-    c0 = rng.uniform(lo, hi, V)
-    c1[parent < 0] = p[parent < 0]
-    c0[parent < 0] = p[parent < 0]
-    return ChowLiuTree.from_arrays(parent, p, c1, c0)
-
-
-def random_obs(n, V, rng, density=0.3):
-    return (rng.random((n, V)) < density).astype(np.uint8)
 
 
 def tree_kwargs(tree):

@@ -1,6 +1,4 @@
 """FAB-MAP 2.0 (inverted index) against exact FAB-MAP 1.0, brute-force references and openFABMAP."""
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.special import logsumexp
@@ -11,25 +9,16 @@ from fabplace.exceptions import NotFittedError
 from fabplace.fabmap import FabMap
 from fabplace.fabmap2 import FabMap2, _InvertedIndex
 from fabplace.posterior import posterior
-from naive import random_tree_parents
+import helpers
+from helpers import OPENFABMAP_FIXTURE as FIXTURE
+from helpers import random_tree
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "openfabmap-fixture"
 MODELS = ["chow_liu", "naive_bayes"]
 
 
-def random_tree(V, seed, *, lo=0.01, hi=0.99):
-    rng = np.random.default_rng(seed)
-    parent = random_tree_parents(V, rng)
-    p = rng.uniform(lo, hi, V)
-    c1 = rng.uniform(lo, hi, V)
-    c0 = rng.uniform(lo, hi, V)
-    c1[parent < 0] = p[parent < 0]
-    c0[parent < 0] = p[parent < 0]
-    return ChowLiuTree.from_arrays(parent, p, c1, c0)
-
-
 def random_obs(n, V, rng, density=0.2):
-    return (rng.random((n, V)) < density).astype(np.uint8)
+    """:func:`helpers.random_obs` with this file's sparser default (inverted-index maps)."""
+    return helpers.random_obs(n, V, rng, density)
 
 
 def reference_scores(fm, Lz, Z):
@@ -332,8 +321,7 @@ def test_empty_map_and_validation():
     assert f2.n_places == 1
 
 
-@pytest.mark.skipif(not (FIXTURE / "chowliu_sampled.fabmap2.prob.npy").exists(),
-                    reason=f"openFABMAP fixture not found at {FIXTURE}")
+@pytest.mark.oracle("chowliu_sampled.fabmap2.prob.npy", "chowliu_sampled.fabmap2.loglik.npy")
 def test_openfabmap_fabmap2_fixture():
     tree = ChowLiuTree.from_openfabmap(np.load(FIXTURE / "tree.npy"))
     ref_p = np.load(FIXTURE / "chowliu_sampled.fabmap2.prob.npy")

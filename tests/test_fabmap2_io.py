@@ -5,29 +5,18 @@ import zipfile
 import numpy as np
 import pytest
 
-from fabplace.chow_liu import ChowLiuTree
 from fabplace.exceptions import FormatError
 from fabplace.fabmap import FabMap
 from fabplace.fabmap2 import FabMap2
 from fabplace.io import load_npz, save_npz
-from naive import random_tree_parents
+from helpers import random_obs, random_tree
 
 V = 40
 
 
-def random_tree(V, seed, *, lo=0.01, hi=0.99):
-    rng = np.random.default_rng(seed)
-    parent = random_tree_parents(V, rng)
-    p = rng.uniform(lo, hi, V)
-    c1 = rng.uniform(lo, hi, V)
-    c0 = rng.uniform(lo, hi, V)
-    c1[parent < 0] = p[parent < 0]
-    c0[parent < 0] = p[parent < 0]
-    return ChowLiuTree.from_arrays(parent, p, c1, c0)
-
-
 def obs(rng, n, density=0.2):
-    return (rng.random((n, V)) < density).astype(np.uint8)
+    """``n`` random observations over this file's ``V`` words (:func:`helpers.random_obs`)."""
+    return random_obs(n, V, rng, density)
 
 
 def build(model="chow_liu", new_place="mean_field", seed=0, n_places=60):

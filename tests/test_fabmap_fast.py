@@ -1,12 +1,10 @@
 """openFABMAP's LUT and fast bail-out variants (fabplace.fabmap_fast, fabplace._kernels.fast).
 
-Oracles: openFABMAP's own LUT / FBO outputs (../shared/reference/openfabmap-fixture), the exact
+Oracles: openFABMAP's own LUT / FBO outputs (the vendored tests/data/openfabmap-fixture), the exact
 FabMap, pure-Python re-implementations of openFABMAP's two algorithms written here, and the
 analytic properties of the bail-out bound.
 """
 import math
-from pathlib import Path
-
 import numpy as np
 import pytest
 from scipy.optimize import brentq
@@ -27,25 +25,12 @@ from fabplace.exceptions import FormatError
 from fabplace.fabmap import FabMap
 from fabplace.fabmap_fast import FabMapFBO, FabMapLUT, load
 from fabplace.posterior import posterior
-from naive import location_model_bruteforce, random_tree_parents
+from helpers import load_fixture as _fixture
+from helpers import correlated_random_tree as random_tree
+from helpers import random_obs as binary
+from naive import location_model_bruteforce
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "openfabmap-fixture"
 MODELS = ["chow_liu", "naive_bayes"]
-
-
-def random_tree(V, seed, *, lo=0.02, hi=0.6):
-    rng = np.random.default_rng(seed)
-    parent = random_tree_parents(V, rng)
-    p = rng.uniform(lo, hi, V)
-    c1 = np.clip(p + rng.uniform(0.0, 0.35, V), 0.01, 0.99)
-    c0 = np.clip(p * rng.uniform(0.3, 1.0, V), 0.01, 0.99)
-    c1[parent < 0] = p[parent < 0]
-    c0[parent < 0] = p[parent < 0]
-    return ChowLiuTree.from_arrays(parent, p, c1, c0)
-
-
-def binary(n, V, rng, density=0.3):
-    return (rng.random((n, V)) < density).astype(np.uint8)
 
 
 def revisits(P, n, rng, keep=0.7, noise=0.03):
@@ -151,17 +136,12 @@ def fbo_reference(fm, z, models, *, rt, psgd, start, its):
 
 
 # ------------------------------------------------------------------ openFABMAP fixture
-def _fixture(name):
-    return np.load(FIXTURE / name)
-
-
 @pytest.fixture(scope="module")
 def fixture_tree():
-    if not (FIXTURE / "tree.npy").exists():
-        pytest.skip(f"openFABMAP fixture not found at {FIXTURE}")
     return ChowLiuTree.from_openfabmap(_fixture("tree.npy"))
 
 
+@pytest.mark.oracle
 @pytest.mark.parametrize("variant", ["lut", "fbo"])
 @pytest.mark.parametrize("run,model", [("chowliu_meanfield", "chow_liu"),
                                        ("naive_meanfield", "naive_bayes")])

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from fabplace.exceptions import ImageError
 from fabplace.images import read_image
+from helpers import DAMAGE, damaged
 
 RNG = np.random.RandomState(0)
 
@@ -87,33 +88,12 @@ def test_seeds_read_or_refuse_cleanly(fuzz_check, tmp_path_factory, seeds):
 NAMES = sorted(SEEDS)
 
 
-# A damage is (how, where, xor, length, blob): flip up to three bytes, truncate, or
-# replace a block by other bytes; positions are taken modulo the file length.
-_DAMAGE = st.tuples(st.sampled_from(["flip", "flip", "flip", "truncate", "splice"]),
-                    st.lists(st.tuples(st.integers(0, 2**24), st.integers(1, 255)),
-                             min_size=1, max_size=3),
-                    st.integers(0, 30), st.binary(max_size=30))
-
-
-def _damaged(raw: bytes, damage) -> bytes:
-    how, flips, length, blob = damage
-    out = bytearray(raw)
-    if how == "flip":
-        for where, xor in flips:
-            out[where % len(out)] ^= xor
-        return bytes(out)
-    i = flips[0][0] % len(out)
-    if how == "truncate":
-        return bytes(out[:i])
-    return bytes(out[:i]) + blob + bytes(out[i + length:])
-
-
 @pytest.mark.parametrize("name", NAMES)
 @settings(max_examples=120)
-@given(_DAMAGE, MAX_SIDES)
+@given(DAMAGE, MAX_SIDES)
 def test_damaged_images(fuzz_check, tmp_path_factory, seeds, name, damage, max_side):
     ext, raw = seeds[name]
-    _read(fuzz_check, tmp_path_factory, name, ext, _damaged(raw, damage), max_side)
+    _read(fuzz_check, tmp_path_factory, name, ext, damaged(raw, damage), max_side)
 
 
 @settings(max_examples=800)

@@ -20,6 +20,7 @@ from hypothesis.extra import numpy as hnp
 from fabplace.batch import load_observation_matrix
 from fabplace.io import save_observations
 from fabplace.openfabmap_io import write_bow_descriptors
+from helpers import DAMAGE, damaged
 
 RNG = np.random.RandomState(0)
 X = (RNG.rand(6, 9) < 0.4).astype(np.uint8)
@@ -60,32 +61,11 @@ def _load(fuzz_check, tmp_path_factory, suffix, raw):
 SUFFIXES = [".npy", ".npz", ".yml", ".xml", ".json", ".yml.gz"]
 
 
-# A damage is (how, where, xor, length, blob): flip up to three bytes, truncate, or
-# replace a block by other bytes; positions are taken modulo the file length.
-_DAMAGE = st.tuples(st.sampled_from(["flip", "flip", "flip", "truncate", "splice"]),
-                    st.lists(st.tuples(st.integers(0, 2**24), st.integers(1, 255)),
-                             min_size=1, max_size=3),
-                    st.integers(0, 30), st.binary(max_size=30))
-
-
-def _damaged(raw: bytes, damage) -> bytes:
-    how, flips, length, blob = damage
-    out = bytearray(raw)
-    if how == "flip":
-        for where, xor in flips:
-            out[where % len(out)] ^= xor
-        return bytes(out)
-    i = flips[0][0] % len(out)
-    if how == "truncate":
-        return bytes(out[:i])
-    return bytes(out[:i]) + blob + bytes(out[i + length:])
-
-
 @pytest.mark.parametrize("suffix", SUFFIXES)
 @settings(max_examples=150)
-@given(_DAMAGE)
+@given(DAMAGE)
 def test_damaged_bytes(fuzz_check, tmp_path_factory, valid, suffix, damage):
-    _load(fuzz_check, tmp_path_factory, suffix, _damaged(valid[suffix], damage))
+    _load(fuzz_check, tmp_path_factory, suffix, damaged(valid[suffix], damage))
 
 
 ARRAYS = hnp.arrays(

@@ -14,6 +14,7 @@ from hypothesis import strategies as st
 from fabplace import openfabmap_io as ofio
 from fabplace.chow_liu import ChowLiuTree
 from fabplace.vocabulary import Vocabulary
+from helpers import DAMAGE, damaged
 
 RNG = np.random.RandomState(0)
 X = (RNG.rand(30, 5) < 0.4).astype(np.uint8)
@@ -76,34 +77,13 @@ NODES = sorted(READERS)
 KEYS = [(n, s) for s in (".yml", ".xml", ".json") for n in NODES]
 
 
-# A damage is (how, where, xor, length, blob): flip up to three bytes, truncate, or
-# replace a block by other bytes; positions are taken modulo the file length.
-_DAMAGE = st.tuples(st.sampled_from(["flip", "flip", "flip", "truncate", "splice"]),
-                    st.lists(st.tuples(st.integers(0, 2**24), st.integers(1, 255)),
-                             min_size=1, max_size=3),
-                    st.integers(0, 30), st.binary(max_size=30))
-
-
-def _damaged(raw: bytes, damage) -> bytes:
-    how, flips, length, blob = damage
-    out = bytearray(raw)
-    if how == "flip":
-        for where, xor in flips:
-            out[where % len(out)] ^= xor
-        return bytes(out)
-    i = flips[0][0] % len(out)
-    if how == "truncate":
-        return bytes(out[:i])
-    return bytes(out[:i]) + blob + bytes(out[i + length:])
-
-
 _SYNTAX = st.sampled_from([b"[", b"]", b"{", b"}", b":", b"<", b">", b"\"", b"-1", b"1e999",
                            b"nan", b"\x00", b"\n", b"rows: 9", b"dt: q"])
 
 
 @pytest.mark.parametrize("key", KEYS, ids=[f"{n}{s}" for n, s in KEYS])
 @settings(max_examples=60)
-@given(_DAMAGE, st.integers(0, 2**20), _SYNTAX, st.booleans())
+@given(DAMAGE, st.integers(0, 2**20), _SYNTAX, st.booleans())
 def test_damaged_files(fuzz_check, tmp_path_factory, valid, key, damage, where, token, by_line):
     """Bytes damaged at random, a syntax token inserted, or a whole line deleted."""
     raw = valid[key]
@@ -115,7 +95,7 @@ def test_damaged_files(fuzz_check, tmp_path_factory, valid, key, damage, where, 
             del lines[where % len(lines)]
         raw = b"\n".join(lines)
     else:
-        raw = _damaged(raw, damage)
+        raw = damaged(raw, damage)
     _read(fuzz_check, tmp_path_factory, key[0], key[1], raw)
 
 

@@ -21,6 +21,7 @@ from fabplace.encoder import ObservationEncoder
 from fabplace.fabmap import FabMap
 from fabplace.posterior import posterior
 from fabplace.sequence import SequenceMatcher
+from helpers import train_test_observations
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 
@@ -278,10 +279,7 @@ def test_adapt_refused_on_a_sequence_dataset(tmp_path, capsys):
 # ----------------------------------------------------------------------------- run --observations
 @pytest.fixture(scope="module")
 def matrices():
-    rng = np.random.default_rng(7)
-    p = rng.uniform(0.05, 0.4, 12)
-    train = (rng.random((60, 12)) < p).astype(np.uint8)
-    test = (rng.random((20, 12)) < p).astype(np.uint8)
+    train, test = train_test_observations(7, 60, 20)
     test[14:19] = test[2:7]  # a revisited stretch
     return train, test
 

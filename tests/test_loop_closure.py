@@ -1,6 +1,7 @@
 """Online loop-closure detector: window, acceptance, consistency, motion prior."""
 import numpy as np
 import pytest
+from scipy.special import logsumexp
 
 from fabplace.chow_liu import ChowLiuTree
 from fabplace.fabmap import FabMap
@@ -107,11 +108,65 @@ def test_motion_prior_is_a_distribution_and_moves_forward(tree):
     assert prior[1 + 3] == 0.0
 
 
-def test_motion_model_runs_and_finds_revisits(tree):
+def _motion_log_prior_bruteforce(prev_log_post, n_places, p_new, bias):
+    """openFABMAP's motion model, one hypothesis at a time (independent of the detector).
+
+    Each place k of the previous posterior sends 1/3 of its mass to itself, 2/3 * bias to
+    k + 1 and 2/3 * (1 - bias) to k - 1 (a move off either end of the map stays at k); the
+    previous new-place mass is spread evenly; the places share 1 - p_new, the new place p_new.
+    """
+    if prev_log_post is None or len(prev_log_post) <= 1:
+        places = [1.0 / n_places] * n_places
+    else:
+        prev = np.exp(prev_log_post)
+        places = [prev[0] / n_places] * n_places
+        for k in range(len(prev) - 1):
+            for step, share in ((0, 1 / 3), (1, 2 / 3 * bias), (-1, 2 / 3 * (1 - bias))):
+                dest = k + step if 0 <= k + step < n_places else k
+                places[dest] += share * prev[1 + k]
+        total = sum(places)
+        places = [p / total for p in places]
+    with np.errstate(divide="ignore"):
+        return np.log([p_new] + [(1 - p_new) * p for p in places])
+
+
+def _log_odds_of(r, place):
+    """log p(place | z) - log p(any other place | z), the new place left out."""
+    others = np.delete(r.log_posterior[1:], place)
+    return r.log_posterior[1 + place] - logsumexp(others)
+
+
+@pytest.mark.parametrize("bias", [1.0, 0.5])
+def test_motion_model_matches_bruteforce_and_favours_the_predicted_place(tree, bias):
     rng = np.random.default_rng(0)
     frames, truth = _sequence(rng)
-    res = _run(tree, frames, motion_model=True)
+    det = LoopClosureDetector(FabMap(tree), window=5, threshold=0.98, motion_model=True,
+                              p_new_place=0.6, motion_bias=bias)
+    prev, res = None, []
+    for z in frames:
+        r = det.process(z)
+        res.append(r)
+        # the frame itself is still pending, so the map holds exactly the places it was scored on
+        loglik = det.fabmap.compare(z[None, :])[0]
+        assert loglik.shape == (1 + r.n_places,)
+        if r.n_places:
+            joint = loglik + _motion_log_prior_bruteforce(prev, r.n_places, 0.6, bias)
+        else:
+            joint = loglik
+        expected = joint - logsumexp(joint)
+        np.testing.assert_allclose(r.log_posterior, expected, rtol=0, atol=1e-9)
+        prev = expected
     assert all(r.best_frame == t for r, t in zip(res, truth) if t >= 0)
+    # against the uniform prior: along the revisit run (places 5, 6, ... in order) the motion
+    # prior predicts the next place, so that place gains log-odds over the other places
+    plain = _run(tree, frames)
+    revisits = [i for i, t in enumerate(truth) if t >= 0]
+    gains = [_log_odds_of(res[i], truth[i]) - _log_odds_of(plain[i], truth[i])
+             for i in revisits[1:]]
+    assert min(gains) > 0.0 and np.median(gains) > 3.0, np.round(gains, 2)
+    # a first visit is not favoured: the motion prior has no place to predict it
+    assert _log_odds_of(res[revisits[0]], 5) == pytest.approx(
+        _log_odds_of(plain[revisits[0]], 5), abs=0.5)
 
 
 def test_bad_parameters():

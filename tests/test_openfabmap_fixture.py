@@ -1,8 +1,9 @@
 """fabplace's exact FAB-MAP 1.0 against outputs of the C++ openFABMAP (external oracle).
 
-See ../shared/reference/openfabmap-fixture/README.md for how the fixture was produced.
+The fixture is vendored in tests/data/openfabmap-fixture: its README.md says what each file holds,
+PROVENANCE.md how it was produced, and MANIFEST.sha256 pins every byte (checked below).
 """
-from pathlib import Path
+import hashlib
 
 import numpy as np
 import pytest
@@ -16,12 +17,10 @@ from fabplace.chow_liu import (
 )
 from fabplace.fabmap import FabMap
 from fabplace.posterior import posterior
-from naive import mutual_information_openfabmap, undirected_edges
+from helpers import OPENFABMAP_FIXTURE as FIXTURE
+from naive import fabmap_posteriors_bruteforce, mutual_information_openfabmap, undirected_edges
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "openfabmap-fixture"
-
-pytestmark = pytest.mark.skipif(not (FIXTURE / "tree.npy").exists(),
-                                reason=f"openFABMAP fixture not found at {FIXTURE}")
+pytestmark = pytest.mark.oracle
 
 RUNS = {
     "chowliu_meanfield.fabmap1": dict(model="chow_liu", p_obs_given_absent=0.0),
@@ -53,6 +52,33 @@ def _run_all_mode(fm, test, *, use_localize=False):
             ll[i, : i + 1], prob[i, : i + 1] = row, posterior(row, smoothing=fm.smoothing)
             fm.add(test[i])
     return ll, prob
+
+
+def test_vendored_fixture_matches_manifest():
+    """Every file of the vendored fixture is listed in MANIFEST.sha256 with its hash, and no
+    listed file is missing: a changed, added or lost byte fails here, not in an oracle."""
+    lines = (FIXTURE / "MANIFEST.sha256").read_text().splitlines()
+    listed = {name: digest for digest, name in (line.split("  ", 1) for line in lines if line)}
+    present = {p.name for p in FIXTURE.iterdir()} - {"MANIFEST.sha256", "PROVENANCE.md"}
+    assert set(listed) == present, f"not in manifest: {sorted(present - set(listed))}, " \
+        f"missing: {sorted(set(listed) - present)}"
+    wrong = [name for name, digest in listed.items()
+             if hashlib.sha256((FIXTURE / name).read_bytes()).hexdigest() != digest]
+    assert not wrong, f"fixture files differ from MANIFEST.sha256: {wrong}"
+    # the inputs and outputs the oracle tests read, with the README's shapes
+    assert len(listed) == 21 and "README.md" in listed
+    assert np.load(FIXTURE / "tree.npy").shape == (4, 200)
+    assert np.load(FIXTURE / "test.npy").shape == (160, 200)
+    assert np.load(FIXTURE / "chowliu_sampled.fabmap2.prob.npy").shape == (160, 161)
+
+
+def test_bruteforce_reference_reproduces_openfabmap(tree):
+    """The term-by-term reference other tests trust (naive.fabmap_posteriors_bruteforce) is
+    itself checked against openFABMAP, on the first rows of the sequence."""
+    k = 14
+    ours = fabmap_posteriors_bruteforce(_load("test.npy")[:k], tree, pzge=0.39, pzgne=0.0)
+    ref = np.nan_to_num(_load("chowliu_meanfield.fabmap1.prob.npy")[:k, : k + 1], nan=0.0)
+    np.testing.assert_allclose(ours, ref, rtol=0, atol=1e-12)
 
 
 def test_tree_round_trip(tree):

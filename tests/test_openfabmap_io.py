@@ -10,19 +10,10 @@ from fabplace.chow_liu import ChowLiuTree
 from fabplace.exceptions import FormatError
 from fabplace.fabmap import FabMap
 from fabplace.vocabulary import Vocabulary
-from naive import random_tree_parents
+from helpers import OPENFABMAP_FIXTURE as FIXTURE
+from helpers import random_tree
 
-FIXTURE = Path(__file__).resolve().parents[2] / "shared" / "reference" / "openfabmap-fixture"
 SUFFIXES = [".yml", ".yaml", ".xml", ".yml.gz"]
-
-
-def random_tree(V, seed):
-    rng = np.random.default_rng(seed)
-    parent = random_tree_parents(V, rng)
-    p, c1, c0 = (rng.uniform(0.01, 0.99, V) for _ in range(3))
-    c1[parent < 0] = p[parent < 0]
-    c0[parent < 0] = p[parent < 0]
-    return ChowLiuTree.from_arrays(parent, p, c1, c0)
 
 
 def tree_arrays(t):
@@ -193,8 +184,7 @@ def test_hand_written_vocabulary_and_bow(tmp_path):
 
 
 # --------------------------------------------------------------------------- fixture
-@pytest.mark.skipif(not (FIXTURE / "tree.npy").exists(),
-                    reason=f"openFABMAP fixture not found at {FIXTURE}")
+@pytest.mark.oracle
 def test_fixture_tree_through_yaml(tmp_path):
     raw = np.load(FIXTURE / "tree.npy")
     expected = ChowLiuTree.from_openfabmap(raw)

@@ -1,6 +1,6 @@
 """Tests for fabplace.vocabulary and the Hamming kernels (against numpy references)."""
 import pickle
-import time
+import zipfile
 
 import numpy as np
 import pytest
@@ -390,15 +390,33 @@ def test_save_load_roundtrip(kind, tmp_path, sift_like, orb_like):
     np.testing.assert_array_equal(clone.quantize(x), voc.quantize(x))
 
 
-def test_load_is_fast(tmp_path):
+def test_load_is_one_binary_read_and_no_computation(tmp_path, monkeypatch):
+    """Loading stays cheap for big vocabularies (checked by structure, not by a clock).
+
+    The words are one binary array member of the archive, the JSON header does not grow
+    with the vocabulary, and load neither refits nor quantises anything.
+    """
     words = np.random.default_rng(0).random((2000, 128)).astype(np.float32)
     path = _fitted(words, "euclidean").save(tmp_path / "big.npz")
-    Vocabulary.load(path)
-    t0 = time.perf_counter()
+    small = _fitted(words[:20], "euclidean").save(tmp_path / "small.npz")
+    sizes = {}
+    for name, p in (("big", path), ("small", small)):
+        with zipfile.ZipFile(p) as zf:
+            members = {info.filename: info.file_size for info in zf.infolist()}
+        assert set(members) == {"words.npy", "__header__.npy"}, members
+        sizes[name] = members
+    assert sizes["big"]["words.npy"] >= words.nbytes  # raw float32, not text
+    # only the digits of n_words differ between the two headers
+    assert abs(sizes["big"]["__header__.npy"] - sizes["small"]["__header__.npy"]) <= 8, sizes
+
+    def forbidden(*args, **kwargs):
+        raise AssertionError("Vocabulary.load must not compute on the words")
+
+    for method in ("fit", "quantize", "transform"):
+        monkeypatch.setattr(Vocabulary, method, forbidden)
     loaded = Vocabulary.load(path)
-    elapsed = time.perf_counter() - t0
+    assert loaded.words_.dtype == np.float32 and loaded.words_.flags.c_contiguous
     assert loaded.words_.tobytes() == words.tobytes()
-    assert elapsed < 0.5, f"loading 2000x128 words took {elapsed:.3f} s"
 
 
 def test_load_truncated_file_raises(tmp_path, orb_like):

@@ -7,8 +7,10 @@ from __future__ import annotations
 import numba
 import numpy as np
 
+from . import jit
 
-@numba.njit(cache=True, nogil=True)
+
+@jit
 def _align_row(Z, last, length, velocities, out_score, out_velocity):
     """Best-aligned mean of ``Z`` along straight paths ending at row ``last``.
 
@@ -36,13 +38,13 @@ def _align_row(Z, last, length, velocities, out_score, out_velocity):
         out_velocity[j] = best_v
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
+@jit(parallel=True)
 def _align_all(Z, length, velocities, out_score, out_velocity):
     for i in numba.prange(Z.shape[0]):
         _align_row(Z, i, length, velocities, out_score[i], out_velocity[i])
 
 
-@numba.njit(cache=True, nogil=True)
+@jit
 def _abs_sums(X):
     """sum |X_i| per row, summed in the same order as :func:`_sad_row` sums differences (so a
     zero place against any query gives exactly -2)."""
@@ -55,7 +57,7 @@ def _abs_sums(X):
     return out
 
 
-@numba.njit(cache=True, nogil=True)
+@jit
 def _sad_row(q, mq, P, mp, out_row):
     """out_row[j] = -sum|q - P_j| / (0.5 (sum|q| + sum|P_j|)), in [-2, 0]; -2 if both are 0."""
     for j in range(P.shape[0]):
@@ -66,7 +68,7 @@ def _sad_row(q, mq, P, mp, out_row):
         out_row[j] = -t / den if den > 0.0 else -2.0
 
 
-@numba.njit(cache=True, nogil=True, parallel=True)
+@jit(parallel=True)
 def _neg_normalized_sad(Q, P, q_abs, p_abs, out):
     """Normalised SAD of every query row against every place row (parallel over queries);
     ``q_abs``, ``p_abs``: the rows' sums of absolute values."""
@@ -74,7 +76,7 @@ def _neg_normalized_sad(Q, P, q_abs, p_abs, out):
         _sad_row(Q[i], q_abs[i], P, p_abs, out[i])
 
 
-@numba.njit(cache=True, nogil=True)
+@jit
 def _neg_normalized_sad_serial(Q, P, q_abs, p_abs, out):
     """The same, on one thread: a single online query is not worth waking a thread pool
     (on a loaded machine the pool's start-up cost 100x the work)."""

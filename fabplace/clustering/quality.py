@@ -12,11 +12,11 @@ appearance compactness ("silhouette of descriptors").
 from __future__ import annotations
 
 import logging
-import numbers
 
 import numpy as np
 
 from ..descriptors.distances import METRICS, pairwise_distances
+from ..validation import check_choice, check_int, check_matrix
 
 logger = logging.getLogger(__name__)
 
@@ -49,42 +49,14 @@ def check_n_clusters(n_clusters, n_samples) -> int:
     ValueError
         ``n_clusters < 1`` or ``n_clusters > n_samples``.
     """
-    if isinstance(n_clusters, bool) or not isinstance(n_clusters, numbers.Integral):
-        raise TypeError(f"n_clusters must be an integer; got {n_clusters!r}")
-    n_clusters = int(n_clusters)
+    n_clusters = check_int("n_clusters", n_clusters, 1)
     n_samples = int(n_samples)
-    if n_clusters < 1:
-        raise ValueError(f"n_clusters must be >= 1; got {n_clusters}")
     if n_clusters > n_samples:
         raise ValueError(
             f"n_clusters={n_clusters} is larger than the number of samples N={n_samples}; "
             f"ask for at most {n_samples} clusters or give more samples"
         )
     return n_clusters
-
-
-def _check_data(X, name: str = "X", *, min_features: int = 0) -> np.ndarray:
-    """``X`` as a finite, C-contiguous float64 ``(N, D)`` array (N may be 0)."""
-    if hasattr(X, "tocsr") or hasattr(X, "tocoo"):  # scipy.sparse, without importing it
-        raise TypeError(f"{name} is a sparse matrix; sparse input is not supported, pass a "
-                        f"dense array ({name}.toarray())")
-    arr = np.asarray(X)
-    if arr.dtype == object or arr.dtype.kind not in "iuf":
-        raise TypeError(f"{name} must be a real numeric array; got dtype {arr.dtype}")
-    if arr.ndim != 2:
-        hint = ""
-        if arr.ndim == 1:
-            hint = (f"; Reshape your data with {name}.reshape(-1, 1) for one feature or "
-                    f"{name}[None, :] for one sample")
-        raise ValueError(f"{name} must be 2-D (n_samples, n_features); got shape {arr.shape}{hint}")
-    if arr.shape[1] < min_features:
-        raise ValueError(f"{name} has {arr.shape[1]} feature(s) (shape={arr.shape}) while a "
-                         f"minimum of {min_features} is required.")
-    arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if arr.size and not np.isfinite(arr).all():
-        bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=1)))
-        raise ValueError(f"{name} contains NaN or infinite values ({bad} row(s)); remove or repair them")
-    return arr
 
 
 def _check_labels(labels, n: int, name: str = "labels") -> np.ndarray:
@@ -128,9 +100,8 @@ def moment_of_inertia(X, labels, *, normalize: str = "cluster", squared: bool = 
     ValueError
         Bad ``normalize``, non-2-D ``X``, mismatched lengths, NaN/inf.
     """
-    if normalize not in _NORMALIZE:
-        raise ValueError(f"normalize must be one of {_NORMALIZE}; got {normalize!r}")
-    x = _check_data(X)
+    check_choice("normalize", normalize, _NORMALIZE)
+    x = check_matrix(X)
     lab = _check_labels(labels, x.shape[0])
     if x.shape[0] == 0:
         return float("nan")
@@ -188,9 +159,8 @@ def silhouette(X, labels, *, metric: str = "euclidean") -> float:
     """
     from sklearn.metrics import silhouette_score
 
-    if metric not in _SILHOUETTE_METRICS:
-        raise ValueError(f"metric must be one of {_SILHOUETTE_METRICS}; got {metric!r}")
-    x = _check_data(X)
+    check_choice("metric", metric, _SILHOUETTE_METRICS)
+    x = check_matrix(X)
     n = x.shape[0]
     if metric == "precomputed" and x.shape[1] != n:
         raise ValueError(f"metric='precomputed' needs a square (N, N) distance matrix; got {x.shape}")

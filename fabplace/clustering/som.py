@@ -11,10 +11,9 @@ import numbers
 
 import numpy as np
 from sklearn.base import BaseEstimator, ClusterMixin
-from sklearn.utils import check_random_state
 
 from ..exceptions import NotFittedError
-from .quality import _check_data
+from ..validation import check_choice, check_float, check_int, check_matrix, check_random_state
 
 logger = logging.getLogger(__name__)
 
@@ -35,12 +34,7 @@ def _resolve_grid(grid) -> tuple[int, int]:
     except (TypeError, ValueError):
         raise ValueError(f"grid must be an int n (a 1 x n map) or a pair (rows, cols); "
                          f"got {grid!r}") from None
-    for v in (rows, cols):
-        if isinstance(v, bool) or not isinstance(v, numbers.Integral):
-            raise TypeError(f"grid sizes must be integers; got {grid!r}")
-        if v < 1:
-            raise ValueError(f"grid sizes must be >= 1; got {grid!r}")
-    return int(rows), int(cols)
+    return check_int("grid rows", rows, 1), check_int("grid cols", cols, 1)
 
 
 def grid_positions(grid, topology: str = "hexagonal") -> np.ndarray:
@@ -60,8 +54,7 @@ def grid_positions(grid, topology: str = "hexagonal") -> np.ndarray:
     ndarray of float64, shape (rows * cols, 2)
         ``(x, y)`` of each neuron; neuron index ``j = r * cols + c`` (row-major).
     """
-    if topology not in _TOPOLOGIES:
-        raise ValueError(f"topology must be one of {_TOPOLOGIES}; got {topology!r}")
+    check_choice("topology", topology, _TOPOLOGIES)
     rows, cols = _resolve_grid(grid)
     r, c = np.divmod(np.arange(rows * cols), cols)
     if topology == "rectangular":
@@ -196,20 +189,10 @@ class SelfOrganizingMap(ClusterMixin, BaseEstimator):
 
     def _validate_params(self) -> tuple[int, int]:
         grid = _resolve_grid(self.grid)
-        if self.topology not in _TOPOLOGIES:
-            raise ValueError(f"topology must be one of {_TOPOLOGIES}; got {self.topology!r}")
-        if isinstance(self.n_epochs, bool) or not isinstance(self.n_epochs, numbers.Integral):
-            raise TypeError(f"n_epochs must be an integer; got {self.n_epochs!r}")
-        if self.n_epochs < 1:
-            raise ValueError(f"n_epochs must be >= 1; got {self.n_epochs}")
-        for name in ("initial_neighborhood", "learning_rate"):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, numbers.Real):
-                raise TypeError(f"{name} must be a number; got {v!r}")
-            if not (np.isfinite(v) and v > 0):
-                raise ValueError(f"{name} must be a finite number > 0; got {v}")
-        if self.learning_rate > 1:
-            raise ValueError(f"learning_rate must be in (0, 1]; got {self.learning_rate}")
+        check_choice("topology", self.topology, _TOPOLOGIES)
+        check_int("n_epochs", self.n_epochs, 1)
+        check_float("initial_neighborhood", self.initial_neighborhood, 0, strict_low=True)
+        check_float("learning_rate", self.learning_rate, 0, 1, strict_low=True)
         return grid
 
     def fit(self, X, y=None) -> "SelfOrganizingMap":
@@ -233,7 +216,7 @@ class SelfOrganizingMap(ClusterMixin, BaseEstimator):
         from .._kernels import som as _ks
 
         grid = self._validate_params()
-        x = _check_data(X, min_features=1)
+        x = check_matrix(X, min_features=1)
         n, d = x.shape
         if n == 0:
             raise ValueError("SelfOrganizingMap.fit needs at least one sample; got X of shape "
@@ -314,7 +297,7 @@ class SelfOrganizingMap(ClusterMixin, BaseEstimator):
         if not hasattr(self, "weights_"):
             raise NotFittedError("This SelfOrganizingMap instance is not fitted yet. Call "
                                  "'fit' with training descriptors first.")
-        x = _check_data(X)
+        x = check_matrix(X)
         if x.shape[1] != self.n_features_in_:
             raise ValueError(f"X has {x.shape[1]} features, but SelfOrganizingMap is "
                              f"expecting {self.n_features_in_} features as input")

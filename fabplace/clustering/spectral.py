@@ -7,7 +7,6 @@ not the row-normalised NJW embedding.
 from __future__ import annotations
 
 import logging
-import numbers
 import warnings
 
 import numpy as np
@@ -17,10 +16,10 @@ import scipy.sparse.linalg
 from sklearn.base import BaseEstimator, ClusterMixin
 from sklearn.cluster import KMeans
 from sklearn.exceptions import ConvergenceWarning
-from sklearn.utils import check_random_state
 
 from ..descriptors.distances import METRICS, pairwise_distances
-from .quality import _check_data, check_n_clusters
+from ..validation import check_choice, check_float, check_int, check_matrix, check_random_state
+from .quality import check_n_clusters
 
 logger = logging.getLogger(__name__)
 
@@ -219,22 +218,12 @@ class SpectralClustering(ClusterMixin, BaseEstimator):
         self.random_state = random_state
 
     def _validate_params(self) -> None:
-        for name, low in (("n_neighbors", 1), ("n_init", 1)):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-                raise TypeError(f"{name} must be an integer; got {value!r}")
-            if value < low:
-                raise ValueError(f"{name} must be >= {low}; got {value}")
-        if self.sigma is not None:
-            if isinstance(self.sigma, bool) or not isinstance(self.sigma, numbers.Real):
-                raise TypeError(f"sigma must be a positive number or None; got {self.sigma!r}")
-            if not (np.isfinite(self.sigma) and self.sigma > 0):
-                raise ValueError(f"sigma must be a finite number > 0 (or None); got {self.sigma}")
-        if self.metric not in _SPECTRAL_METRICS:
-            raise ValueError(f"metric must be one of {_SPECTRAL_METRICS}; got {self.metric!r}")
-        if self.eigen_solver not in _EIGEN_SOLVERS:
-            raise ValueError(
-                f"eigen_solver must be one of {_EIGEN_SOLVERS}; got {self.eigen_solver!r}")
+        check_int("n_neighbors", self.n_neighbors, 1)
+        check_int("n_init", self.n_init, 1)
+        if self.sigma is not None:  # None = the median kNN distance, resolved in fit
+            check_float("sigma", self.sigma, 0, strict_low=True)
+        check_choice("metric", self.metric, _SPECTRAL_METRICS)
+        check_choice("eigen_solver", self.eigen_solver, _EIGEN_SOLVERS)
 
     def fit(self, X, y=None) -> "SpectralClustering":
         """Cluster the samples.
@@ -256,7 +245,7 @@ class SpectralClustering(ClusterMixin, BaseEstimator):
             non-square or negative precomputed distances.
         """
         self._validate_params()
-        x = _check_data(X, min_features=1)
+        x = check_matrix(X, min_features=1)
         n = x.shape[0]
         if self.metric == "precomputed":
             if x.shape[1] != n:

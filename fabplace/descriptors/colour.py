@@ -11,10 +11,6 @@ pixels with ``S < saturation_threshold`` are left out of the hue histogram.
 A histogram ignores where a pixel is, so the descriptor is exactly invariant to any
 permutation of the pixels, in particular to a circular column shift (a robot rotation
 on a panorama).
-
-The module also holds the small private helpers (parameter checks, ``get_params``)
-shared by :mod:`~fabplace.descriptors.gist` and
-:mod:`~fabplace.descriptors.edge_histogram`.
 """
 from __future__ import annotations
 
@@ -25,13 +21,8 @@ import numpy as np
 
 from ..exceptions import ImageError
 from ..images import as_image
-from ._base import (
-    _DescriptorBase,
-    _check_bool,
-    _check_float,
-    _check_int,
-    _image_hw,
-)
+from ..validation import check_bool, check_float, check_int
+from .base import DescriptorBase, image_hw
 
 logger = logging.getLogger(__name__)
 
@@ -69,7 +60,7 @@ def _bin_index(values: np.ndarray, n_bins: int, span: float, *, circular: bool) 
     return np.clip(idx, 0, n_bins - 1)
 
 
-class ColourHistogram(_DescriptorBase):
+class ColourHistogram(DescriptorBase):
     """Per-channel colour histogram over R, G, B, H, S, L (paper B).
 
     Parameters
@@ -122,10 +113,10 @@ class ColourHistogram(_DescriptorBase):
 
     def _validated(self) -> tuple[int, str, bool, float]:
         return (
-            _check_int("bins", self.bins, 1),
+            check_int("bins", self.bins, 1),
             _check_channels(self.channels),
-            _check_bool("exclude_grey_hue", self.exclude_grey_hue),
-            _check_float("saturation_threshold", self.saturation_threshold, 0.0),
+            check_bool("exclude_grey_hue", self.exclude_grey_hue),
+            check_float("saturation_threshold", self.saturation_threshold, 0.0),
         )
 
     def compute(self, image) -> np.ndarray:
@@ -181,7 +172,7 @@ class ColourHistogram(_DescriptorBase):
             ``image_shape`` is not that of an RGB image ``(H, W, 3)``.
         """
         bins, channels, _, _ = self._validated()
-        _image_hw(image_shape)
+        image_hw(image_shape)
         if len(tuple(image_shape)) != 3 or int(tuple(image_shape)[2]) not in (3, 4):
             raise ValueError(
                 f"colour histogram needs an RGB image (H, W, 3), got {tuple(image_shape)}"

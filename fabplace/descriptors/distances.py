@@ -15,11 +15,12 @@ from __future__ import annotations
 import logging
 
 import numpy as np
-from scipy.spatial.distance import cdist
+
+from ..validation import check_choice, check_matrix
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["METRICS", "pairwise_distances", "nearest"]
+__all__ = ["METRICS", "check_metric", "pairwise_distances", "nearest"]
 
 METRICS = ("euclidean", "cosine", "correlation")
 
@@ -29,18 +30,19 @@ METRICS = ("euclidean", "cosine", "correlation")
 UNDEFINED_DISTANCE = 1.0
 
 
-def _as_matrix(x, name: str) -> np.ndarray:
-    arr = np.asarray(x)
-    if arr.dtype == object or arr.dtype.kind not in "iuf":
-        raise TypeError(f"{name} must be a real numeric array; got dtype {arr.dtype}")
-    if arr.ndim != 2:
-        hint = f" (use {name}[None, :] for a single vector)" if arr.ndim == 1 else ""
-        raise ValueError(f"{name} must be 2-D (n, D); got shape {arr.shape}{hint}")
-    arr = np.ascontiguousarray(arr, dtype=np.float64)
-    if not np.all(np.isfinite(arr)):
-        bad = int(np.count_nonzero(~np.isfinite(arr).all(axis=1)))
-        raise ValueError(f"{name} contains NaN or infinite values ({bad} row(s))")
-    return arr
+def check_metric(metric) -> str:
+    """Validate a distance name: one of :data:`METRICS`.
+
+    Returns
+    -------
+    str
+
+    Raises
+    ------
+    ValueError
+        Any other value.
+    """
+    return check_choice("metric", metric, METRICS)
 
 
 def _unit_rows(x: np.ndarray, centre: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -98,10 +100,9 @@ def pairwise_distances(A, B, metric: str = "euclidean") -> np.ndarray:
     a constant vector, is undefined (``cdist`` gives NaN). It is set to
     ``UNDEFINED_DISTANCE = 1.0`` and one warning per call is logged.
     """
-    if metric not in METRICS:
-        raise ValueError(f"metric must be one of {METRICS}; got {metric!r}")
-    a = _as_matrix(A, "A")
-    b = _as_matrix(B, "B")
+    check_metric(metric)
+    a = check_matrix(A, "A")
+    b = check_matrix(B, "B")
     if a.shape[1] != b.shape[1]:
         raise ValueError(
             f"A and B must have the same number of columns D; got A {a.shape}, B {b.shape}"
@@ -110,7 +111,11 @@ def pairwise_distances(A, B, metric: str = "euclidean") -> np.ndarray:
     if n == 0 or m == 0:
         return np.zeros((n, m), dtype=np.float64)
     if metric == "euclidean":
-        # direct differences (not the |a|^2+|b|^2-2ab expansion): identical rows give 0
+        # direct differences (not the |a|^2+|b|^2-2ab expansion): identical rows give 0.
+        # Imported here: scipy.spatial (with scipy.linalg) costs ~0.2 s at start-up, and the
+        # descriptor package is loaded by every encoder, which never calls this.
+        from scipy.spatial.distance import cdist
+
         return cdist(a, b, "euclidean")
 
     ua, bad_a = _unit_rows(a, centre=metric == "correlation")

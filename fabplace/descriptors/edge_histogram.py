@@ -38,14 +38,8 @@ import math
 import numpy as np
 
 from ..images import as_image
-from ._base import (
-    _DescriptorBase,
-    _check_bool,
-    _check_choice,
-    _check_float,
-    _check_int,
-    _image_hw,
-)
+from ..validation import check_bool, check_choice, check_float, check_int
+from .base import DescriptorBase, image_hw
 
 logger = logging.getLogger(__name__)
 
@@ -80,9 +74,9 @@ def edge_block_size(height: int, width: int, *, min_side: int = 70,
     block_side : int
         ``b = max(2, 2 floor(sqrt(kW kH / desired_blocks) / 2))`` pixels (even).
     """
-    height = _check_int("height", height, 1)
-    width = _check_int("width", width, 1)
-    min_side = _check_int("min_side", min_side, 1)
+    height = check_int("height", height, 1)
+    width = check_int("width", width, 1)
+    min_side = check_int("min_side", min_side, 1)
     short = min(height, width)
     factor = 1 if short >= min_side else -(-min_side // short)
     h, w = factor * height, factor * width
@@ -90,7 +84,7 @@ def edge_block_size(height: int, width: int, *, min_side: int = 70,
     return factor, max(2, b)
 
 
-class EdgeHistogram(_DescriptorBase):
+class EdgeHistogram(DescriptorBase):
     """MPEG-7 Edge Histogram Descriptor, local (80 values) or in horizontal slices.
 
     Parameters
@@ -150,18 +144,18 @@ class EdgeHistogram(_DescriptorBase):
 
     # ------------------------------------------------------------------ layout
     def _validated(self):
-        layout = _check_choice("layout", self.layout, _LAYOUTS)
-        n_slices = _check_int("n_slices", self.n_slices, 1)
-        threshold = _check_float("threshold", self.threshold, 0.0)
-        min_side = _check_int("min_side", self.min_side, 1)
+        layout = check_choice("layout", self.layout, _LAYOUTS)
+        n_slices = check_int("n_slices", self.n_slices, 1)
+        threshold = check_float("threshold", self.threshold, 0.0)
+        min_side = check_int("min_side", self.min_side, 1)
         block_size = self.block_size
         if block_size is not None:
-            block_size = _check_int("block_size", block_size, 2)
+            block_size = check_int("block_size", block_size, 2)
             if block_size % 2:
                 raise ValueError(
                     f"block_size must be even (four equal sub-blocks); got {block_size}"
                 )
-        homomorphic = _check_bool("homomorphic", self.homomorphic)
+        homomorphic = check_bool("homomorphic", self.homomorphic)
         return layout, n_slices, threshold, min_side, block_size, homomorphic
 
     def _layout(self, height: int, width: int):
@@ -201,7 +195,7 @@ class EdgeHistogram(_DescriptorBase):
             grey = img.astype(np.float64).sum(axis=2) / 3.0
         else:
             grey = img.astype(np.float64)
-        if _check_bool("homomorphic", self.homomorphic):
+        if check_bool("homomorphic", self.homomorphic):
             from .homomorphic import homomorphic_filter  # lazy: optional pre-treatment
 
             grey = np.asarray(homomorphic_filter(grey), dtype=np.float64)
@@ -273,7 +267,7 @@ class EdgeHistogram(_DescriptorBase):
         ValueError
             An image of this shape is too small for the regions.
         """
-        h, w = _image_hw(image_shape)
+        h, w = image_hw(image_shape)
         *_, n_row_regions, n_col_regions = self._layout(h, w)
         return 5 * n_row_regions * n_col_regions
 

@@ -16,8 +16,8 @@ import logging
 
 import numpy as np
 
-from ._base import _DescriptorBase, _image_hw
-from .homomorphic import _check_bool, _check_int, _prepare_grey
+from ..validation import check_bool, check_int
+from .base import DescriptorBase, image_hw, prepare_grey
 
 logger = logging.getLogger(__name__)
 
@@ -25,7 +25,7 @@ __all__ = ["FourierSignature", "fourier_signature", "estimate_shift"]
 
 
 def _check_k1(k1, n_cols: int) -> int:
-    k1 = _check_int("k1", k1, 1)
+    k1 = check_int("k1", k1, 1)
     if 2 * k1 > n_cols:
         raise ValueError(
             f"k1={k1} Fourier coefficients need k1 <= N_y/2, i.e. an image at least "
@@ -76,7 +76,7 @@ def estimate_shift(phase_a, phase_b, n_cols: int) -> int:
         )
     if not (np.all(np.isfinite(pa)) and np.all(np.isfinite(pb))):
         raise ValueError("phases contain NaN or infinite values")
-    n_cols = _check_int("n_cols", n_cols, 1)
+    n_cols = check_int("n_cols", n_cols, 1)
     k1 = pa.shape[1]
     if k1 < 2:
         raise ValueError(
@@ -90,7 +90,7 @@ def estimate_shift(phase_a, phase_b, n_cols: int) -> int:
     return int(np.argmax(score))
 
 
-class FourierSignature(_DescriptorBase):
+class FourierSignature(DescriptorBase):
     """Fourier Signature: magnitudes of the first ``k1`` DFT coefficients of each row.
 
     Parameters
@@ -131,7 +131,7 @@ class FourierSignature(_DescriptorBase):
     def _pool_rows(self, grey: np.ndarray) -> np.ndarray:
         if self.n_rows is None:
             return grey
-        n = _check_int("n_rows", self.n_rows, 1)
+        n = check_int("n_rows", self.n_rows, 1)
         if n > grey.shape[0]:
             raise ValueError(f"n_rows={n} exceeds the image's {grey.shape[0]} rows")
         # band means: the same weights for every column, so column rolls commute with it
@@ -141,7 +141,7 @@ class FourierSignature(_DescriptorBase):
         return out / np.bincount(idx, minlength=n)[:, None]
 
     def _validate(self, n_cols: int) -> tuple[int, bool]:
-        return _check_k1(self.k1, n_cols), _check_bool("homomorphic", self.homomorphic)
+        return _check_k1(self.k1, n_cols), check_bool("homomorphic", self.homomorphic)
 
     def transform(self, image) -> tuple[np.ndarray, np.ndarray]:
         """Magnitude and phase of the kept coefficients.
@@ -167,7 +167,7 @@ class FourierSignature(_DescriptorBase):
         grey_shape = np.shape(image)
         if len(grey_shape) >= 2:
             self._validate(int(grey_shape[1]))  # fail before any filtering work
-        grey = _prepare_grey(image, _check_bool("homomorphic", self.homomorphic))
+        grey = prepare_grey(image, check_bool("homomorphic", self.homomorphic))
         k1, _ = self._validate(grey.shape[1])
         spec = np.fft.fft(self._pool_rows(np.asarray(grey, dtype=np.float64)), axis=1)[:, :k1]
         return np.abs(spec), np.angle(spec)
@@ -196,7 +196,7 @@ class FourierSignature(_DescriptorBase):
         ValueError
             ``k1 > N_y / 2``.
         """
-        h, w = _image_hw(image_shape)
+        h, w = image_hw(image_shape)
         k1, _ = self._validate(w)
         return (h if self.n_rows is None else int(self.n_rows)) * k1
 

@@ -58,14 +58,8 @@ import numpy as np
 import scipy.fft as sfft
 
 from ..images import to_grey
-from ._base import (
-    _DescriptorBase,
-    _check_bool,
-    _check_choice,
-    _check_float,
-    _check_int,
-    _image_hw,
-)
+from ..validation import check_bool, check_choice, check_float, check_int
+from .base import DescriptorBase, image_hw
 
 logger = logging.getLogger(__name__)
 
@@ -228,7 +222,7 @@ def _binomial_blur(img: np.ndarray, circular: bool) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------- class
-class Gist(_DescriptorBase):
+class Gist(DescriptorBase):
     """Gist descriptor: LMgist (grid or panoramic bands) or the Payá-style variant.
 
     Parameters
@@ -323,22 +317,22 @@ class Gist(_DescriptorBase):
                 "orientations_per_scale must be a non-empty sequence of ints, e.g. "
                 f"(8, 8, 8, 8); got {ops!r}"
             )
-        ops = tuple(_check_int("orientations_per_scale[i]", o, 1) for o in ops)
+        ops = tuple(check_int("orientations_per_scale[i]", o, 1) for o in ops)
         image_size = self.image_size
         if image_size is not None:
-            image_size = _check_int("image_size", image_size, 1)
+            image_size = check_int("image_size", image_size, 1)
         return _Params(
             orientations=ops,
-            n_blocks=_check_int("n_blocks", self.n_blocks, 1),
+            n_blocks=check_int("n_blocks", self.n_blocks, 1),
             image_size=image_size,
-            fc=_check_float("fc_prefilter", self.fc_prefilter, 0.0, strict=True),
-            boundary=_check_int("boundary", self.boundary, 0),
-            layout=_check_choice("layout", self.layout, _LAYOUTS),
-            n_bands=_check_int("n_bands", self.n_bands, 1),
-            variant=_check_choice("variant", self.variant, _VARIANTS),
-            paya_orientations=_check_int("paya_orientations", self.paya_orientations, 1),
-            paya_wavelength=_check_float("paya_wavelength", self.paya_wavelength, 2.0),
-            homomorphic=_check_bool("homomorphic", self.homomorphic),
+            fc=check_float("fc_prefilter", self.fc_prefilter, 0.0, strict_low=True),
+            boundary=check_int("boundary", self.boundary, 0),
+            layout=check_choice("layout", self.layout, _LAYOUTS),
+            n_bands=check_int("n_bands", self.n_bands, 1),
+            variant=check_choice("variant", self.variant, _VARIANTS),
+            paya_orientations=check_int("paya_orientations", self.paya_orientations, 1),
+            paya_wavelength=check_float("paya_wavelength", self.paya_wavelength, 2.0),
+            homomorphic=check_bool("homomorphic", self.homomorphic),
         )
 
     def _check_size(self, p: _Params, h: int, w: int) -> None:
@@ -371,7 +365,7 @@ class Gist(_DescriptorBase):
             The image is smaller than the block grid / band count.
         """
         p = self._validated()
-        h, w = _image_hw(image_shape)
+        h, w = image_hw(image_shape)
         self._check_size(p, h, w)
         n_filters = sum(p.orientations) if p.variant == "lmgist" else 2 * p.paya_orientations
         n_cells = p.n_blocks**2 if p.layout == "grid" else p.n_bands

@@ -15,8 +15,8 @@ import cv2
 import numpy as np
 
 from ..exceptions import FabplaceError
-from ._base import _DescriptorBase, _image_hw
-from .homomorphic import _check_bool, _check_int, _prepare_grey
+from ..validation import check_bool, check_int
+from .base import DescriptorBase, image_hw, prepare_grey
 
 logger = logging.getLogger(__name__)
 
@@ -42,7 +42,7 @@ def _gradients(grey: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return gx, gy
 
 
-class PanoramicHOG(_DescriptorBase):
+class PanoramicHOG(DescriptorBase):
     """HOG over full-width horizontal bands of a panorama (rotation invariant).
 
     Parameters
@@ -111,12 +111,12 @@ class PanoramicHOG(_DescriptorBase):
         else:
             raise ValueError(f"normalize must be one of {_NORMS}; got {self.normalize!r}")
         return {
-            "n_cells": _check_int("n_cells", self.n_cells, 1),
-            "n_bins": _check_int("n_bins", self.n_bins, 1),
-            "signed": _check_bool("signed", self.signed),
+            "n_cells": check_int("n_cells", self.n_cells, 1),
+            "n_bins": check_int("n_bins", self.n_bins, 1),
+            "signed": check_bool("signed", self.signed),
             "norm": norm,
-            "interpolate": _check_bool("interpolate", self.interpolate),
-            "homomorphic": _check_bool("homomorphic", self.homomorphic),
+            "interpolate": check_bool("interpolate", self.interpolate),
+            "homomorphic": check_bool("homomorphic", self.homomorphic),
         }
 
     @staticmethod
@@ -135,7 +135,7 @@ class PanoramicHOG(_DescriptorBase):
         ValueError
             The image has fewer rows than ``n_cells``.
         """
-        h, _ = _image_hw(image_shape)
+        h, _ = image_hw(image_shape)
         p = self._validate()
         self._check_rows(h, p["n_cells"])
         return p["n_cells"] * p["n_bins"]
@@ -162,7 +162,7 @@ class PanoramicHOG(_DescriptorBase):
         shape = np.shape(image)
         if len(shape) >= 2:
             self._check_rows(int(shape[0]), p["n_cells"])  # before the filter's work
-        grey = _prepare_grey(image, p["homomorphic"])
+        grey = prepare_grey(image, p["homomorphic"])
         n_rows, n_cols = grey.shape
         self._check_rows(n_rows, p["n_cells"])
         k2, b2 = p["n_cells"], p["n_bins"]
@@ -230,10 +230,10 @@ def _check_pair(name: str, value) -> tuple[int, int]:
         raise TypeError(f"{name} must be a pair (width, height); got {value!r}") from None
     if len(pair) != 2:
         raise ValueError(f"{name} must be a pair (width, height); got {value!r}")
-    return _check_int(f"{name}[0]", pair[0], 1), _check_int(f"{name}[1]", pair[1], 1)
+    return check_int(f"{name}[0]", pair[0], 1), check_int(f"{name}[1]", pair[1], 1)
 
 
-class PerspectiveHOG(_DescriptorBase):
+class PerspectiveHOG(DescriptorBase):
     """Plain (Dalal-Triggs) HOG of a perspective image, via ``cv2.HOGDescriptor``.
 
     The grey image is resized (``cv2.INTER_AREA``) to ``win_size`` and described as a
@@ -311,8 +311,8 @@ class PerspectiveHOG(_DescriptorBase):
                 )
         return {
             "win": win, "block": block, "stride": stride, "cell": cell,
-            "n_bins": _check_int("n_bins", self.n_bins, 1),
-            "homomorphic": _check_bool("homomorphic", self.homomorphic),
+            "n_bins": check_int("n_bins", self.n_bins, 1),
+            "homomorphic": check_bool("homomorphic", self.homomorphic),
         }
 
     @staticmethod
@@ -341,7 +341,7 @@ class PerspectiveHOG(_DescriptorBase):
         -------
         int
         """
-        _image_hw(image_shape)
+        image_hw(image_shape)
         return self._length(self._validate())
 
     def compute(self, image) -> np.ndarray:
@@ -365,7 +365,7 @@ class PerspectiveHOG(_DescriptorBase):
         """
         p = self._validate()
         hog = self._hog(p)
-        grey = _prepare_grey(image, p["homomorphic"])
+        grey = prepare_grey(image, p["homomorphic"])
         grey8 = np.clip(np.rint(grey), 0, 255).astype(np.uint8)
         resized = cv2.resize(grey8, p["win"], interpolation=cv2.INTER_AREA)
         out = hog.compute(resized)

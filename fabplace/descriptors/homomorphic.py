@@ -8,51 +8,26 @@ the detail (Gonzalez & Woods):
 
     z = ln(1 + f);  Z = FFT2(z) (centred);  g = exp(Re IFFT2(H * Z)) - 1
 
-The module also holds the small private machinery (parameter checks, ``get_params``,
-grey conversion plus optional filtering) shared by the descriptors of paper A
-(:mod:`~fabplace.descriptors.fourier`, :mod:`~fabplace.descriptors.hog`).
+The module also holds :func:`prepare_grey` (grey conversion plus optional filtering),
+which every descriptor with a ``homomorphic`` option uses (through
+:mod:`~fabplace.descriptors.base`).
 """
 from __future__ import annotations
 
 import logging
-import numbers
 
 import numpy as np
 import scipy.fft
 
 from ..exceptions import ImageError
 from ..images import to_grey
+from ..validation import check_bool, check_choice, check_float, check_int
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["homomorphic_filter", "homomorphic_transfer"]
+__all__ = ["homomorphic_filter", "homomorphic_transfer", "prepare_grey"]
 
 _KINDS = ("gaussian", "butterworth")
-
-
-# --------------------------------------------------------------------------- checks
-def _check_int(name: str, value, low: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, numbers.Integral):
-        raise TypeError(f"{name} must be an integer; got {value!r}")
-    if value < low:
-        raise ValueError(f"{name} must be >= {low}; got {value}")
-    return int(value)
-
-
-def _check_float(name: str, value, low: float = 0.0, *, strict: bool = True) -> float:
-    if isinstance(value, bool) or not isinstance(value, numbers.Real):
-        raise TypeError(f"{name} must be a number; got {value!r}")
-    value = float(value)
-    if not np.isfinite(value) or value < low or (strict and value == low):
-        op = ">" if strict else ">="
-        raise ValueError(f"{name} must be finite and {op} {low}; got {value}")
-    return value
-
-
-def _check_bool(name: str, value) -> bool:
-    if not isinstance(value, (bool, np.bool_)):
-        raise TypeError(f"{name} must be True or False; got {value!r}")
-    return bool(value)
 
 
 def _as_grey_float(image, what: str = "image") -> np.ndarray:
@@ -85,8 +60,21 @@ def _as_grey_float(image, what: str = "image") -> np.ndarray:
     return to_grey(arr).astype(np.float64)
 
 
-def _prepare_grey(image, homomorphic: bool) -> np.ndarray:
-    """Grey float64 image (H, W), homomorphically filtered when asked (values 0..255)."""
+def prepare_grey(image, homomorphic: bool) -> np.ndarray:
+    """Grey float64 image, homomorphically filtered when asked.
+
+    Parameters
+    ----------
+    image : array-like, shape (H, W) or (H, W, 3)
+        uint8/uint16 grey or RGB image, or a 2-D float array of intensities >= 0.
+    homomorphic : bool
+        Apply :func:`homomorphic_filter` (default settings) to the grey image.
+
+    Returns
+    -------
+    ndarray of float64, shape (H, W)
+        Intensities on the 0..255 scale.
+    """
     grey = _as_grey_float(image)
     if homomorphic:
         grey = homomorphic_filter(grey)
@@ -204,16 +192,15 @@ def homomorphic_filter(
     spans 0..255.
     """
     f = _as_grey_float(grey, "grey image")
-    gamma_low = _check_float("gamma_low", gamma_low, 0.0)
-    gamma_high = _check_float("gamma_high", gamma_high, 0.0)
-    c = _check_float("c", c, 0.0)
-    if kind not in _KINDS:
-        raise ValueError(f"kind must be one of {_KINDS}; got {kind!r}")
-    order = _check_int("order", order, 1)
-    pad_rows = _check_bool("pad_rows", pad_rows)
-    rescale = _check_bool("rescale", rescale)
+    gamma_low = check_float("gamma_low", gamma_low, 0.0, strict_low=True)
+    gamma_high = check_float("gamma_high", gamma_high, 0.0, strict_low=True)
+    c = check_float("c", c, 0.0, strict_low=True)
+    check_choice("kind", kind, _KINDS)
+    order = check_int("order", order, 1)
+    pad_rows = check_bool("pad_rows", pad_rows)
+    rescale = check_bool("rescale", rescale)
     h, w = f.shape
-    d0 = 0.1 * min(h, w) if d0 is None else _check_float("d0", d0, 0.0)
+    d0 = 0.1 * min(h, w) if d0 is None else check_float("d0", d0, 0.0, strict_low=True)
 
     z = np.log1p(f)
     if pad_rows and h > 1:

@@ -22,7 +22,8 @@ import cv2
 import numpy as np
 
 from ..images import to_grey
-from ._base import _DescriptorBase, _check_int, _image_hw
+from ..validation import check_int
+from .base import DescriptorBase, image_hw
 
 __all__ = ["Thumbnail", "patch_normalize"]
 
@@ -62,7 +63,7 @@ def patch_normalize(thumb: np.ndarray, patch: int | None) -> np.ndarray:
     return out
 
 
-class Thumbnail(_DescriptorBase):
+class Thumbnail(DescriptorBase):
     """Grey thumbnail, patch-normalised (SeqSLAM) or whole-image normalised.
 
     Parameters
@@ -87,9 +88,9 @@ class Thumbnail(_DescriptorBase):
         self.patch = patch
 
     def _validate(self) -> tuple[int, int, int | None]:
-        w = _check_int("width", self.width, 2)
-        h = _check_int("height", self.height, 2)
-        p = None if self.patch is None else _check_int("patch", self.patch, 2)
+        w = check_int("width", self.width, 2)
+        h = check_int("height", self.height, 2)
+        p = None if self.patch is None else check_int("patch", self.patch, 2)
         if p is not None and p > min(w, h):
             raise ValueError(f"patch ({p}) must not exceed the thumbnail size ({w}x{h})")
         return w, h, p
@@ -102,7 +103,7 @@ class Thumbnail(_DescriptorBase):
         image_shape : tuple
             ``(H, W)`` or ``(H, W, C)``; only checked for validity.
         """
-        _image_hw(image_shape)
+        image_hw(image_shape)
         w, h, _ = self._validate()
         return w * h
 

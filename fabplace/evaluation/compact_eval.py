@@ -6,6 +6,11 @@ The localisation protocol (one map traverse, queries with place-match ground tru
 * ``sequence`` datasets: map = the frames before the first revisit (the first frame that has
   a listed loop closure), queries = the later frames that have a listed match in the map.
 
+:func:`localization_split` also takes the options of a dataset-specific protocol (a fixed
+map end, subsampling, excluded frames, a strict ground truth of the same frame only, an
+alternative ground truth); :data:`SPLIT_PRESETS` names those of the shared datasets, and
+:func:`load_split` applies them.
+
 None of the shared datasets has metric positions, so accuracy is place-match accuracy under
 the dataset's ground truth (with its frame tolerance), and the frame index along the map
 traverse stands in for the position where one is needed (silhouette of points, the cluster
@@ -23,17 +28,18 @@ import numpy as np
 from ..compact import CompactMap, build_compact_map
 from ..encoder import descriptor_input
 from ..hierarchical import HierarchicalLocalizer, brute_force_localize
-from ..images import read_image
+from ..images import DEFAULT_MAX_SIDE, read_image
+from ..presets import PRESET_DESCRIPTOR_PARAMS
 from ..progress import progress_bar
-from .metrics import dilate_ground_truth, top1_accuracy
+from .metrics import cluster_hit_rate, dilate_by_frames, top1_accuracy
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["LocalizationSplit", "localization_split", "compute_descriptors", "cluster_summary",
-           "evaluate_compact", "plot_clusters"]
+__all__ = ["LocalizationSplit", "localization_split", "load_split", "SPLIT_PRESETS", "prepare_image",
+           "compute_descriptors", "cluster_summary", "evaluate_compact", "plot_clusters"]
 
-#: Descriptor parameters used for compact maps (as the observation presets).
-DESCRIPTOR_PARAMS = {"gist": {"n_blocks": 2}, "fs": {"k1": 8, "n_rows": 16}}
+#: Descriptor parameters used for compact maps: those of the observation presets.
+DESCRIPTOR_PARAMS = PRESET_DESCRIPTOR_PARAMS
 
 
 @dataclass
@@ -44,12 +50,20 @@ class LocalizationSplit:
     ----------
     map_images, query_images : list of Path
     ground_truth : ndarray of bool, shape (n_query, n_map)
-        Listed true pairs, dilated by ``tolerance`` frames.
+        Listed true pairs, dilated by ``tolerance`` frames (the main ground truth).
     strict_ground_truth : ndarray of bool, shape (n_query, n_map)
-        The listed pairs without tolerance.
+        The listed pairs without tolerance (only the same frame with ``strict="same_frame"``).
     tolerance : int
     protocol : str
         One sentence saying how the split was made.
+    map_frames, query_frames : ndarray of int64, shape (n_map,) and (n_query,)
+        Index of each map / query image in the dataset's own image lists: the position
+        proxy of datasets without metric positions. Default ``arange``.
+    alt_ground_truth : ndarray of bool, shape (n_query, n_map)
+        An alternative ground truth (``alt_tolerance`` of :func:`localization_split`);
+        default ``strict_ground_truth``.
+    name : str
+        The dataset's name.
     """
 
     map_images: list
@@ -58,78 +72,268 @@ class LocalizationSplit:
     strict_ground_truth: np.ndarray
     tolerance: int
     protocol: str
+    map_frames: np.ndarray | None = None
+    query_frames: np.ndarray | None = None
+    alt_ground_truth: np.ndarray | None = None
+    name: str = ""
+
+    def __post_init__(self):
+        if self.map_frames is None:
+            self.map_frames = np.arange(len(self.map_images), dtype=np.int64)
+        if self.query_frames is None:
+            self.query_frames = np.arange(len(self.query_images), dtype=np.int64)
+        if self.alt_ground_truth is None:
+            self.alt_ground_truth = self.strict_ground_truth
+
+    @property
+    def n_map(self) -> int:
+        """Number of map images."""
+        return len(self.map_images)
+
+    @property
+    def n_query(self) -> int:
+        """Number of queries."""
+        return len(self.query_images)
 
 
-def localization_split(dataset, *, tolerance: int | None = None) -> LocalizationSplit:
+#: Named split options of the shared datasets (``../shared/data``): the protocols of the
+#: compact-map experiments (``scripts/compact_exp*.py``), for :func:`load_split`.
+#:
+#: - lip6-outdoor: map = the first traverse (frames 0-459, before the first revisit),
+#:   main = listed pairs +- the dataset's tolerance, alt = strict;
+#: - corridor: main = matches.csv (k-2..k+2, already expanded), strict = alt = k <-> k;
+#: - nordland-64x32: every 4th frame of both traverses minus the dark frames (tunnels,
+#:   night), queries without a match dropped, main = strict, alt = +-4 frames (+-1 kept frame).
+SPLIT_PRESETS = {
+    "lip6-outdoor": {"map_end": 460},
+    "corridor": {"tolerance": 0, "strict": "same_frame"},
+    "nordland-64x32": {"tolerance": 0, "step": 4, "exclude_list": "dark_frames.txt",
+                       "drop_unmatched": True, "alt_tolerance": 4},
+}
+
+
+def _check_frames_option(name: str, value, low: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < low:
+        raise ValueError(f"{name} must be an integer >= {low}, got {value!r}")
+    return int(value)
+
+
+def localization_split(dataset, *, tolerance: int | None = None, map_end: int | None = None,
+                       step: int = 1, exclude=(), drop_unmatched: bool = False,
+                       strict: str = "listed", alt_tolerance: int | None = None) -> LocalizationSplit:
     """Split a :class:`~fabplace.datasets.Dataset` into map and queries (see the module doc).
 
     Parameters
     ----------
     dataset : Dataset
     tolerance : int, optional
-        Frame tolerance; default: the dataset's ``match_tolerance_frames``.
+        Frame tolerance of the main ground truth; default: the dataset's
+        ``match_tolerance_frames``.
+    map_end : int, optional
+        ``sequence`` datasets only: the map is frames ``0 .. map_end - 1`` and the queries are
+        the later frames with a listed match in it. Default: the first revisit.
+    step : int, default=1
+        Keep every ``step``-th frame of the map and of the query lists (frames 0, step, ...).
+    exclude : collection of str
+        Image file names to leave out of the map and the queries (e.g. dark frames).
+    drop_unmatched : bool, default=False
+        ``traverses`` datasets: drop the queries without a listed match in the map (a
+        ``sequence`` split always does).
+    strict : {"listed", "same_frame"}, default="listed"
+        The strict ground truth: the listed pairs, or only those of the same frame index
+        (for a dataset whose list already holds a tolerance, such as VPR-Bench's k-2..k+2).
+    alt_tolerance : int, optional
+        The alternative ground truth: the listed pairs dilated by this many frames; default:
+        the strict ground truth.
+
+    Returns
+    -------
+    LocalizationSplit
+        Tolerances are measured on the frame indices (:func:`dilate_by_frames`), so frames
+        left out of the map never stretch them.
+    """
+    tol = dataset.match_tolerance_frames if tolerance is None else int(tolerance)
+    if tol < 0:
+        raise ValueError(f"tolerance must be >= 0, got {tol}")
+    step = _check_frames_option("step", step, 1)
+    if strict not in ("listed", "same_frame"):
+        raise ValueError(f"strict must be 'listed' or 'same_frame', got {strict!r}")
+    if alt_tolerance is not None:
+        alt_tolerance = _check_frames_option("alt_tolerance", alt_tolerance, 0)
+    excluded = {str(n) for n in exclude}
+    gt = np.asarray(dataset.ground_truth, dtype=bool)
+
+    def kept(images, frames):
+        return np.array([i for i in frames if Path(images[i]).name not in excluded], dtype=np.int64)
+
+    def notes(candidates, mf):
+        n_out = len(candidates) - mf.size
+        return "".join([f", one frame in {step}" if step > 1 else "",
+                        f", {n_out} excluded frames left out" if excluded else ""])
+
+    if dataset.kind == "traverses":
+        if map_end is not None:
+            raise ValueError("map_end applies to 'sequence' datasets; a 'traverses' map is the reference run")
+        cand = range(0, len(dataset.map_images), step)
+        mf = kept(dataset.map_images, cand)
+        qf = kept(dataset.query_images, range(0, len(dataset.query_images), step))
+        listed = gt[np.ix_(qf, mf)]
+        if drop_unmatched:
+            has = listed.any(axis=1)
+            qf, listed = qf[has], listed[has]
+        protocol = (f"{dataset.name}: map = reference traverse ({mf.size} frames{notes(cand, mf)}), queries = query "
+                    f"traverse ({qf.size} frames" + (", those with a listed match" if drop_unmatched else "")
+                    + ")")
+    else:
+        rows = np.flatnonzero(gt.any(axis=1))
+        if rows.size == 0:
+            raise ValueError(f"{dataset.name}: no listed loop closure, so no localisation queries")
+        n = len(dataset.map_images)
+        first = int(rows[0]) if map_end is None else _check_frames_option("map_end", map_end, 1)
+        if first >= n:
+            raise ValueError(f"map_end must be < {n} (the number of frames), got {first}")
+        cand = range(0, first, step)
+        mf = kept(dataset.map_images, cand)
+        qf = kept(dataset.query_images, range(first, n, step))
+        listed = gt[np.ix_(qf, mf)]
+        has = listed.any(axis=1)
+        qf, listed = qf[has], listed[has]
+        where = "before the first revisit" if map_end is None else "the first traverse"
+        protocol = (f"{dataset.name}: map = frames 0-{first - 1} ({where}{notes(cand, mf)}), queries = "
+                    f"the {qf.size} later frames with a listed match in the map")
+    strict_gt = listed & (qf[:, None] == mf[None, :]) if strict == "same_frame" else listed.copy()
+    main = dilate_by_frames(listed, mf, tol) if tol else listed.copy()
+    alt = strict_gt if alt_tolerance is None else (
+        dilate_by_frames(listed, mf, alt_tolerance) if alt_tolerance else listed.copy())
+    return LocalizationSplit([dataset.map_images[i] for i in mf], [dataset.query_images[i] for i in qf],
+                             main, strict_gt, tol, protocol, mf, qf, alt, dataset.name)
+
+
+def load_split(dataset, preset: str | None = None, **options) -> LocalizationSplit:
+    """Split a dataset with the named options of :data:`SPLIT_PRESETS`.
+
+    Parameters
+    ----------
+    dataset : Dataset or path-like
+        A loaded dataset, or its folder (:func:`fabplace.datasets.load_dataset`).
+    preset : str, optional
+        A :data:`SPLIT_PRESETS` name; default: the options alone.
+    **options
+        :func:`localization_split` options, overriding the preset's; ``exclude_list`` names a
+        file in the dataset folder listing image names to exclude (whitespace-separated).
 
     Returns
     -------
     LocalizationSplit
     """
-    tol = dataset.match_tolerance_frames if tolerance is None else int(tolerance)
-    gt = np.asarray(dataset.ground_truth, dtype=bool)
-    if dataset.kind == "traverses":
-        strict = gt
-        maps, queries = list(dataset.map_images), list(dataset.query_images)
-        protocol = (f"{dataset.name}: map = reference traverse ({len(maps)} frames), queries = query "
-                    f"traverse ({len(queries)} frames)")
-    else:
-        rows = np.flatnonzero(gt.any(axis=1))
-        if rows.size == 0:
-            raise ValueError(f"{dataset.name}: no listed loop closure, so no localisation queries")
-        first = int(rows[0])
-        q = rows[rows >= first]
-        strict = gt[np.ix_(q, np.arange(first))]
-        keep = strict.any(axis=1)
-        q, strict = q[keep], strict[keep]
-        maps = list(dataset.map_images[:first])
-        queries = [dataset.query_images[i] for i in q]
-        protocol = (f"{dataset.name}: map = frames 0-{first - 1} (before the first revisit), queries = "
-                    f"the {q.size} later frames with a listed match in the map")
-    return LocalizationSplit(maps, queries, dilate_ground_truth(strict, tol) if tol else strict.copy(),
-                             strict.copy(), tol, protocol)
+    from ..datasets import load_dataset
+
+    if preset is not None and preset not in SPLIT_PRESETS:
+        raise ValueError(f"unknown split preset {preset!r}; choose from {', '.join(SPLIT_PRESETS)}")
+    if not hasattr(dataset, "ground_truth"):
+        dataset = load_dataset(dataset)
+    root = Path(dataset.root)
+    opts = {**SPLIT_PRESETS.get(preset, {}), **options}
+    exclude = set(opts.pop("exclude", ()))
+    listing = opts.pop("exclude_list", None)
+    if listing is not None:
+        f = root / listing
+        if f.exists():
+            exclude |= set(f.read_text().split())
+        else:
+            logger.warning("%s not found: no frames excluded", f)
+    return localization_split(dataset, exclude=sorted(exclude), **opts)
 
 
-def compute_descriptors(images, name: str, *, size=None, progress: bool = False, **params) -> np.ndarray:
+def prepare_image(image, *, size=None, grey: bool = False, max_side: int | None = DEFAULT_MAX_SIDE) -> np.ndarray:
+    """Read (if a path) and optionally convert and resize one image for a global descriptor.
+
+    Parameters
+    ----------
+    image : path-like or ndarray of uint8, shape (H, W) or (H, W, 3)
+    size : (width, height), optional
+        Resize to this size (``cv2.INTER_AREA``) unless the image already has it.
+    grey : bool, default=False
+        Convert to grey first (before resizing, so the resize averages grey levels).
+    max_side : int or None, default DEFAULT_MAX_SIDE
+        Working resolution of image files (:func:`fabplace.images.read_image`).
+
+    Returns
+    -------
+    ndarray of uint8, shape (H, W) or (H, W, 3)
+    """
+    img = image if isinstance(image, np.ndarray) else read_image(image, max_side=max_side)
+    if grey:
+        from ..images import to_grey
+
+        img = to_grey(img)
+    if size is not None and (img.shape[1], img.shape[0]) != tuple(int(s) for s in size):
+        import cv2
+
+        img = cv2.resize(img, tuple(int(s) for s in size), interpolation=cv2.INTER_AREA)
+    return img
+
+
+def compute_descriptors(images, name, *, size=None, grey: bool = False, progress: bool = False,
+                        max_side: int | None = DEFAULT_MAX_SIDE, skipped=(), desc: str | None = None,
+                        dtype=np.float64, **params) -> np.ndarray:
     """Global descriptor of each image, flattened.
+
+    The one loop that turns images into whole-image descriptors:
+    :func:`fabplace.evaluation.runners.compute_descriptors` and the cached stage
+    (:mod:`fabplace.evaluation.cached_stages`) call it.
 
     Parameters
     ----------
     images : sequence of path-like or ndarray
-    name : str
-        A :data:`fabplace.descriptors.DESCRIPTORS` name (e.g. ``"gist"``, ``"hog"``, ``"fs"``).
+    name : str or descriptor object
+        A :data:`fabplace.descriptors.DESCRIPTORS` name (e.g. ``"gist"``, ``"hog"``, ``"fs"``),
+        or an object with ``compute(image)`` (then no ``params``).
     size : (width, height), optional
         Resize every image first (so that images of different datasets are comparable).
+    grey : bool, default=False
+        Convert every image to grey before resizing (see :func:`prepare_image`).
     progress : bool, default=False
+    max_side : int or None, default DEFAULT_MAX_SIDE
+        Working resolution of image files.
+    skipped : collection of int
+        Images not to read (e.g. frames an encoder skipped); their rows are zero.
+    desc : str, optional
+        Label of the progress bar.
+    dtype : dtype or None, default float64
+        Of the result; None = the descriptor's own.
     **params
         Descriptor parameters (default: :data:`DESCRIPTOR_PARAMS`).
 
     Returns
     -------
-    ndarray of float64, shape (n_images, D)
+    ndarray, shape (n_images, D)
+        ``(n_images, 0)`` when no image was described.
     """
-    import cv2
+    if isinstance(name, str):
+        from ..descriptors import make_descriptor
 
-    from ..descriptors import make_descriptor
-
-    desc = make_descriptor(name, **{**DESCRIPTOR_PARAMS.get(name, {}), **params})
-    rows = []
-    for im in progress_bar(images, enabled=progress, desc=f"{name} descriptors"):
-        img = read_image(im) if not isinstance(im, np.ndarray) else im
-        if size is not None:
-            img = cv2.resize(img, tuple(int(s) for s in size), interpolation=cv2.INTER_AREA)
+        descriptor = make_descriptor(name, **{**DESCRIPTOR_PARAMS.get(name, {}), **params})
+        label = name
+    else:
+        if params:
+            raise TypeError(f"descriptor parameters {sorted(params)} given with a descriptor object")
+        descriptor, label = name, getattr(name, "name", type(name).__name__)
+    skip = {int(i) for i in skipped}
+    rows: list = []
+    for i, im in enumerate(progress_bar(images, enabled=progress, desc=desc or f"{label} descriptors")):
+        if i in skip:
+            rows.append(None)
+            continue
+        img = prepare_image(im, size=size, grey=grey, max_side=max_side)
         # a grey camera's frame reaches a colour descriptor as neutral RGB, as in the encoder
-        rows.append(np.asarray(desc.compute(descriptor_input(desc, img)), dtype=np.float64).ravel())
-    if not rows:
-        return np.zeros((0, 0))
-    return np.stack(rows)
+        rows.append(np.asarray(descriptor.compute(descriptor_input(descriptor, img))).ravel())
+    good = [r for r in rows if r is not None]
+    if not good:
+        return np.zeros((len(rows), 0), dtype=dtype or np.float64)
+    blank = np.zeros_like(good[0])
+    out = np.vstack([blank if r is None else r for r in rows])
+    return out if dtype is None else out.astype(dtype, copy=False)
 
 
 def cluster_summary(cm: CompactMap, positions=None) -> dict:
@@ -251,10 +455,7 @@ def evaluate_compact(split: LocalizationSplit, map_descriptors, query_descriptor
     gt, strict = split.ground_truth, split.strict_ground_truth
     nq = max(len(split.query_images), 1)
     # a query has several true images: a cluster hit = any of them lies in a searched cluster
-    lab = cm.labels
-    hit = np.array([np.isin(lab[gt[i]], hier.clusters[i]).any() for i in range(gt.shape[0])]) \
-        if gt.shape[0] else np.zeros(0, bool)
-    has = gt.any(axis=1)
+    hit_rate = cluster_hit_rate(hier.clusters, cm.labels, gt) if gt.shape[0] else float("nan")
     m = {
         "protocol": split.protocol, "tolerance": split.tolerance,
         "n_map": len(split.map_images), "n_query": len(split.query_images), "top_k": int(top_k),
@@ -262,7 +463,7 @@ def evaluate_compact(split: LocalizationSplit, map_descriptors, query_descriptor
         "accuracy_strict": top1_accuracy(hier.map_index, strict),
         "flat_accuracy": top1_accuracy(flat.map_index, gt),
         "flat_accuracy_strict": top1_accuracy(flat.map_index, strict),
-        "cluster_hit_rate": float(hit[has].mean()) if has.any() else float("nan"),
+        "cluster_hit_rate": hit_rate,
         "distance_evaluations_per_query": float(hier.n_distance_evaluations.mean()) if len(hier) else 0.0,
         "flat_distance_evaluations_per_query": float(len(split.map_images)),
         "ms_per_query": 1e3 * t_h / nq, "flat_ms_per_query": 1e3 * t_f / nq,

@@ -27,6 +27,9 @@ __all__ = [
     "confidence",
     "median_confidence",
     "pr_summary",
+    "dilate_by_frames",
+    "cluster_hit_rate",
+    "frame_error",
 ]
 
 _LN10 = math.log(10.0)
@@ -449,3 +452,116 @@ def pr_summary(curve: PRCurve, threshold: float | None = None) -> dict:
         p, r = curve.at_threshold(threshold)
         out.update(threshold=float(threshold), precision=p, recall=r)
     return out
+
+
+def dilate_by_frames(gt, map_frames, tolerance: int) -> np.ndarray:
+    """Widen every true pair by ``tolerance`` frames of the dataset, not columns of the map.
+
+    :func:`dilate_ground_truth` counts map columns; when the map leaves frames out
+    (subsampled, or frames dropped), a column step spans several frames and would stretch
+    the tolerance. Here the distance is measured on each column's frame index instead.
+
+    Parameters
+    ----------
+    gt : array_like of bool, shape (n_query, n_map)
+        Listed true pairs.
+    map_frames : array_like of int, shape (n_map,)
+        Frame index (>= 0) of each map column in the dataset's own image list.
+    tolerance : int
+        Non-negative tolerance in frames.
+
+    Returns
+    -------
+    ndarray of bool, shape (n_query, n_map)
+        ``out[i, j]`` is True when some ``gt[i, m]`` is True with
+        ``|map_frames[m] - map_frames[j]| <= tolerance``. With ``map_frames = arange(n_map)``
+        this is :func:`dilate_ground_truth`.
+    """
+    gt = _as_gt(gt)
+    frames = np.asarray(map_frames)
+    if frames.ndim != 1 or frames.shape[0] != gt.shape[1]:
+        raise ValueError(f"map_frames must have shape ({gt.shape[1]},), got {frames.shape}")
+    if frames.size and (not np.issubdtype(frames.dtype, np.integer) or frames.min() < 0):
+        raise ValueError("map_frames must hold non-negative integer frame indices")
+    if gt.size == 0:
+        return gt.copy()
+    # place the listed pairs on the full frame axis, dilate there, read the map columns back
+    on_frames = np.zeros((gt.shape[0], int(frames.max()) + 1), dtype=bool)
+    rows, cols = np.nonzero(gt)
+    on_frames[rows, frames[cols]] = True
+    return dilate_ground_truth(on_frames, tolerance)[:, frames]
+
+
+def cluster_hit_rate(searched_clusters, labels, gt) -> float:
+    """Fraction of the queries with a true match whose searched clusters hold one.
+
+    The coarse step of a hierarchical localisation can only succeed when a searched cluster
+    contains a true map image: this is the upper bound of its accuracy.
+
+    Parameters
+    ----------
+    searched_clusters : array_like of int, shape (n_query, k)
+        Clusters searched per query (``k`` >= 0; entries < 0 are padding, never a hit).
+    labels : array_like of int, shape (n_map,)
+        Cluster of each map image (< 0 = in no cluster).
+    gt : array_like of bool, shape (n_query, n_map)
+
+    Returns
+    -------
+    float
+        NaN when ``k == 0`` or no query has a true match.
+    """
+    gt = _as_gt(gt)
+    clusters = np.asarray(searched_clusters)
+    labels = np.asarray(labels)
+    if clusters.ndim != 2 or clusters.shape[0] != gt.shape[0]:
+        raise ValueError(f"searched_clusters must have shape ({gt.shape[0]}, k), got {clusters.shape}")
+    if labels.shape != (gt.shape[1],):
+        raise ValueError(f"labels must have shape ({gt.shape[1]},), got {labels.shape}")
+    has = gt.any(axis=1)
+    if clusters.shape[1] == 0 or not has.any():
+        return float("nan")
+    # contains[i, c]: query i has a true map image in cluster c (clusters >= 0 only)
+    n_c = int(max(labels.max(initial=-1), clusters.max(initial=-1))) + 1
+    member = np.zeros((gt.shape[1], n_c), dtype=bool)
+    inside = labels >= 0
+    member[np.flatnonzero(inside), labels[inside]] = True
+    contains = (gt.astype(np.int64) @ member.astype(np.int64)) > 0
+    valid = clusters >= 0
+    hit = (np.take_along_axis(contains, np.where(valid, clusters, 0), axis=1) & valid).any(axis=1)
+    return float(np.count_nonzero(hit & has)) / int(np.count_nonzero(has))
+
+
+def frame_error(estimated_frames, gt, map_frames) -> np.ndarray:
+    """Distance in frames from each estimate to the query's nearest true map frame.
+
+    None of the shared datasets has metric positions; the frame index along the traverse
+    stands in for the position, so this is a localisation error in frames (comparable only
+    within one dataset).
+
+    Parameters
+    ----------
+    estimated_frames : array_like of float, shape (n_query,)
+        Estimated frame index per query (a map frame, or e.g. a cluster's mean frame).
+    gt : array_like of bool, shape (n_query, n_map)
+        True pairs (usually the strict ones).
+    map_frames : array_like of int, shape (n_map,)
+        Frame index of each map column.
+
+    Returns
+    -------
+    ndarray of float64, shape (n_query,)
+        ``min_j |map_frames[j] - estimated_frames[i]|`` over the true ``j``; NaN for a query
+        without a true pair.
+    """
+    gt = _as_gt(gt)
+    est = np.asarray(estimated_frames, dtype=np.float64)
+    frames = np.asarray(map_frames, dtype=np.float64)
+    if est.shape != (gt.shape[0],) or frames.shape != (gt.shape[1],):
+        raise ValueError(f"estimated_frames must have shape ({gt.shape[0]},) and map_frames "
+                         f"({gt.shape[1]},), got {est.shape} and {frames.shape}")
+    if gt.shape[1] == 0:
+        return np.full(gt.shape[0], np.nan)
+    d = np.where(gt, np.abs(frames[None, :] - est[:, None]), np.inf).min(axis=1)
+    d[~gt.any(axis=1)] = np.nan
+    return d

@@ -14,28 +14,24 @@ import numpy as np
 
 from ..fabmap import FabMap
 from ..io import save_npz
+from ..maps import VARIANTS, make_map  # VARIANTS: the registry's names, re-exported here
 from ..loop_closure import LoopClosureDetector, LoopClosureResult
-from ..posterior import log_posterior, posterior
 from ..progress import progress_bar
-from .metrics import (
-    confidence,
-    detection_correct,
-    dilate_ground_truth,
-    median_confidence,
-    precision_recall,
-    recall_at_k,
-    top1_accuracy,
+# the scorers lived here: kept importable from their old home (scripts, notebooks)
+from .scores import (  # noqa: F401
+    SequenceScores,
+    TraverseScores,
+    sequence_metrics,
+    traverse_metrics,
 )
 
 logger = logging.getLogger(__name__)
 
 
-#: FAB-MAP inference variants selectable with ``fabmap.variant`` / ``--variant``.
-VARIANTS = ("fabmap1", "fabmap2", "lut", "fbo")
-
-
 def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = None):
-    """Make an empty :class:`FabMap` (or ``FabMap2``) from the ``fabmap`` section of a configuration.
+    """Make an empty place map from the ``fabmap`` section of a configuration.
+
+    A thin wrapper of :func:`fabplace.maps.make_map` (the variant registry, :data:`VARIANTS`).
 
     Parameters
     ----------
@@ -44,20 +40,18 @@ def build_fabmap(tree, config: dict, training_observations: np.ndarray | None = 
         Full configuration (see :data:`fabplace.config.DEFAULT_CONFIG`).
     training_observations : ndarray of shape (n_train, n_bits), optional
         Needed by the sampled new-place model; must not contain the map's frames.
+
+    Returns
+    -------
+    FabMap, FabMap2, FabMapLUT or FabMapFBO
+        As ``fabmap.variant`` names it.
     """
     f = config["fabmap"]
     variant = f.get("variant", "fabmap1")
-    if variant == "fabmap1":
-        cls = FabMap
-    elif variant == "fabmap2":
-        from ..fabmap2 import FabMap2 as cls
-    elif variant == "lut":
-        from ..fabmap_fast import FabMapLUT as cls
-    elif variant == "fbo":
-        from ..fabmap_fast import FabMapFBO as cls
-    else:
+    if variant not in VARIANTS:
         raise ValueError(f"fabmap.variant must be one of {VARIANTS}, got {variant!r}")
-    fm = cls(
+    fm = make_map(
+        variant,
         tree,
         p_obs_given_exists=f["p_obs_given_exists"],
         p_obs_given_absent=f["p_obs_given_absent"],
@@ -539,77 +533,6 @@ def rescore_traverse(
     return ll
 
 
-def sequence_metrics(
-    results: Sequence[LoopClosureResult], ground_truth: np.ndarray, *, tolerance: int, threshold: float,
-    recall_at: Sequence[int] = (1, 5, 10),
-) -> dict[str, Any]:
-    """Precision-recall figures of an online run.
-
-    Parameters
-    ----------
-    results : sequence of LoopClosureResult, one per frame
-    ground_truth : bool ndarray of shape (n_frames, n_frames)
-        ``ground_truth[i, j]``: frame j is a true match of query frame i.
-    tolerance : int
-        A detection (i, j) is true if a listed match of i lies within ``tolerance`` frames of j.
-    threshold : float
-        Acceptance threshold (reported precision and recall at it).
-    recall_at : sequence of int
-        K of the reported Recall@K (``recall_at_K``) over the eligible places.
-
-    Returns
-    -------
-    dict
-        ``recall_at_100_precision``, ``average_precision``, ``precision_at_threshold``,
-        ``recall_at_threshold``, ``n_positives``, ``n_queries``, ``n_accepted``, the curve,
-        and FAB-MAP's own ``accuracy`` (is the most probable eligible place, before any
-        gate, a true match? over the frames that have one) and ``median_confidence``
-        (best true over best wrong hypothesis, new place included, unsmoothed).
-    """
-    gt = np.asarray(ground_truth, dtype=bool)
-    best = np.array([r.best_frame for r in results], dtype=np.int64)
-    scores = np.array([r.score for r in results], dtype=np.float64)
-    accepted = np.array([r.accepted for r in results], dtype=bool)
-    gt_tol = dilate_ground_truth(gt, tolerance) if tolerance > 0 else gt
-    correct = detection_correct(best, gt_tol)
-    n_pos = int(gt.any(axis=1).sum())
-    valid = np.isfinite(scores) | (scores == np.inf)
-    curve = precision_recall(np.where(valid, scores, -np.inf), correct, n_pos)
-    tp = int((accepted & correct).sum())
-    n_acc = int(accepted.sum())
-    # FAB-MAP alone (before any gate): top-1 accuracy and paper B's confidence
-    n = len(results)
-    lp = np.full((n, 1 + gt.shape[1]), -np.inf)
-    for r in results:
-        if r.log_posterior is not None:
-            lp[r.frame, : r.log_posterior.size] = r.log_posterior
-    top = np.where(lp[:, 1:].max(axis=1) > -np.inf, np.argmax(lp[:, 1:], axis=1), -1)
-    has = gt.any(axis=1)
-    top_ok = detection_correct(top, gt_tol)
-    conf = confidence(lp, gt_tol & has[:, None], new_place_column=True)
-    conf = np.where(has, conf, np.nan)
-    mc = median_confidence(conf)
-    recall = recall_at_k(lp[:, 1:], gt_tol & has[:, None], recall_at)
-    return {
-        "accuracy": float(top_ok[has].mean()) if has.any() else float("nan"),
-        **{f"recall_at_{k}": v for k, v in recall.items() if k != 1},
-        "median_confidence": float(mc["median"]),
-        "median_log10_confidence": float(mc["median_log10"]),
-        "recall_at_100_precision": float(curve.recall_at_100_precision),
-        "average_precision": float(curve.average_precision),
-        "precision_at_threshold": float(tp / n_acc) if n_acc else float("nan"),
-        "recall_at_threshold": float(tp / n_pos) if n_pos else float("nan"),
-        "threshold": float(threshold),
-        "n_accepted": n_acc,
-        "n_true_accepted": tp,
-        "n_positives": n_pos,
-        "n_queries": int(len(results)),
-        "match_tolerance_frames": int(tolerance),
-        "_curve": curve,
-        "_correct": correct,
-    }
-
-
 def localize_traverse(
     fabmap: FabMap,
     map_observations: np.ndarray,
@@ -635,78 +558,3 @@ def localize_traverse(
         rows.append(fabmap.compare(query_observations[i][None, :])[0])
         times.append((time.perf_counter() - t0) * 1e3)
     return np.vstack(rows) if rows else np.zeros((0, 1 + fabmap.n_places)), np.asarray(times)
-
-
-def traverse_metrics(
-    log_likelihood: np.ndarray,
-    ground_truth: np.ndarray,
-    *,
-    smoothing: float,
-    threshold: float,
-    candidates: np.ndarray | None = None,
-) -> dict[str, Any]:
-    """Accuracy, confidence and precision-recall for a query traverse.
-
-    Parameters
-    ----------
-    log_likelihood : ndarray of shape (n_query, 1 + n_map)
-        Column 0 = new place.
-    ground_truth : bool ndarray of shape (n_query, n_map)
-    smoothing : float
-        Posterior smoothing factor (for the probability threshold only).
-    threshold : float
-        Acceptance threshold on the smoothed posterior.
-    candidates : int ndarray of shape (n_query,), optional
-        The detection of each query after geometric verification (-1 = every candidate
-        rejected). Default: the most probable place, unverified.
-
-    Notes
-    -----
-    ``accuracy`` (top-1) always uses the most probable place, before any verification.
-    The precision-recall ranking uses the log-odds of each query's detection.
-    """
-    from scipy.special import logsumexp
-
-    gt = np.asarray(ground_truth, dtype=bool)
-    lp = log_posterior(log_likelihood)
-    n = lp.shape[0]
-    # a query with no finite place (a skipped frame) has no best place: -1, a miss
-    best = np.where(np.isfinite(lp[:, 1:]).any(axis=1), np.argmax(lp[:, 1:], axis=1), -1)
-    det = best.copy() if candidates is None else np.asarray(candidates, dtype=np.int64)
-    if det.shape != (n,):
-        raise ValueError(f"candidates must have shape ({n},), got {det.shape}")
-    ok = det >= 0
-    safe = np.where(ok, det, 0)
-    lp_det = lp[np.arange(n), 1 + safe]
-    rest = lp.copy()
-    rest[np.arange(n), 1 + safe] = -np.inf
-    scores = np.where(ok, lp_det - logsumexp(rest, axis=1), -np.inf)
-    correct = detection_correct(det, gt)
-    n_pos = int(gt.any(axis=1).sum())
-    curve = precision_recall(scores, correct, n_pos)
-    probs = posterior(log_likelihood, smoothing=smoothing)
-    accepted = ok & (probs[np.arange(n), 1 + safe] >= threshold)
-    tp = int((accepted & correct).sum())
-    conf = confidence(log_likelihood, gt, new_place_column=True)
-    mc = median_confidence(conf)
-    conf_places = confidence(log_likelihood[:, 1:], gt, new_place_column=False)
-    mcp = median_confidence(conf_places)
-    return {
-        "accuracy": float(top1_accuracy(best, gt)),
-        "median_confidence": float(mc["median"]),
-        "median_log10_confidence": float(mc["median_log10"]),
-        "median_confidence_places_only": float(mcp["median"]),
-        "recall_at_100_precision": float(curve.recall_at_100_precision),
-        "average_precision": float(curve.average_precision),
-        "precision_at_threshold": float(tp / accepted.sum()) if accepted.sum() else float("nan"),
-        "recall_at_threshold": float(tp / n_pos) if n_pos else float("nan"),
-        "threshold": float(threshold),
-        "n_accepted": int(accepted.sum()),
-        "n_positives": n_pos,
-        "n_queries": int(n),
-        "_curve": curve,
-        "_correct": correct,
-        "_best": best,
-        "_detections": det,
-        "_posterior": np.exp(lp[:, 1:]),
-    }

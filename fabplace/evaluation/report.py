@@ -6,7 +6,6 @@ so an interrupted run never leaves a truncated result in place of a complete one
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import json
 import logging
@@ -17,72 +16,16 @@ from typing import Any, Iterable, Mapping, Sequence
 
 import numpy as np
 
-from ..io import atomic_write
+from ..io import atomic_write_text
+from ..validation import to_jsonable  # re-exported: the evaluation writers' converter
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["to_jsonable", "write_json", "write_csv", "markdown_table"]
 
 
-def to_jsonable(obj: Any, _where: str = "obj") -> Any:
-    """Convert ``obj`` to plain JSON types.
-
-    numpy scalars and arrays become Python numbers and (nested) lists, NaN and +-inf become
-    ``None`` (JSON has no such numbers), paths become strings, tuples and sets lists,
-    dataclasses dicts; dict keys become strings.
-
-    Raises
-    ------
-    TypeError
-        For any other type, naming where in ``obj`` it sits.
-    """
-    if obj is None or isinstance(obj, (str, bool)):
-        return obj
-    if isinstance(obj, np.bool_):
-        return bool(obj)
-    if isinstance(obj, (int, np.integer)):
-        return int(obj)
-    if isinstance(obj, (float, np.floating)):
-        x = float(obj)
-        return x if math.isfinite(x) else None
-    if isinstance(obj, np.ndarray):
-        if obj.dtype.kind not in "biuf":
-            raise TypeError(f"{_where}: cannot write an array of dtype {obj.dtype} to JSON")
-        if obj.dtype.kind == "f":
-            # object array so NaN/inf can become None without a Python loop per element
-            out = obj.astype(object)
-            out[~np.isfinite(obj)] = None
-            return out.tolist()
-        return obj.tolist()
-    if isinstance(obj, os.PathLike):
-        return os.fspath(obj)
-    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
-        return to_jsonable({f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}, _where)
-    if isinstance(obj, Mapping):
-        out = {}
-        for k, v in obj.items():
-            if isinstance(k, str):
-                key = k
-            elif isinstance(k, (bool, int, float, np.generic)):
-                key = str(to_jsonable(k, f"{_where} key"))
-            else:
-                raise TypeError(f"{_where}: dict key {k!r} cannot be a JSON key")
-            out[key] = to_jsonable(v, f"{_where}[{k!r}]")
-        return out
-    if isinstance(obj, (list, tuple, set, frozenset)):
-        items = sorted(obj, key=repr) if isinstance(obj, (set, frozenset)) else obj
-        return [to_jsonable(v, f"{_where}[{i}]") for i, v in enumerate(items)]
-    raise TypeError(f"{_where}: cannot write {type(obj).__name__} to JSON")
-
-
-def _atomic_write_text(path: Path, text: str) -> Path:
-    with atomic_write(path, "w", encoding="utf-8", newline="") as fh:
-        fh.write(text)
-    return Path(path)
-
-
 def write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> Path:
-    """Write ``obj`` as JSON atomically (see :func:`to_jsonable` for the conversions).
+    """Write ``obj`` as JSON atomically (see :func:`fabplace.validation.to_jsonable`).
 
     Parameters
     ----------
@@ -95,7 +38,7 @@ def write_json(path: str | os.PathLike, obj: Any, *, indent: int = 2) -> Path:
     Path
     """
     text = json.dumps(to_jsonable(obj), indent=indent, allow_nan=False) + "\n"
-    out = _atomic_write_text(Path(path), text)
+    out = atomic_write_text(path, text)
     logger.debug("wrote %s", out)
     return out
 
@@ -152,7 +95,7 @@ def write_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]],
         writer.writerow(cols)
     for row in rows:
         writer.writerow([_csv_cell(row.get(c)) for c in cols])
-    return _atomic_write_text(Path(path), buf.getvalue())
+    return atomic_write_text(path, buf.getvalue())
 
 
 def _is_number(v: Any) -> bool:
