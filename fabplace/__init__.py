@@ -73,6 +73,14 @@ _EXPORTS = {
     "ImageError": "exceptions",
     "DatasetError": "exceptions",
     "NotFittedError": "exceptions",
+    "ConfigError": "config",
+    "resolve_config": "config",
+    "validate_config": "config",
+    "DEFAULT_CONFIG": "config",
+    "VerificationStore": "verification_store",
+    "compare_to_map": "batch",
+    "verify_candidates": "geometry",
+    "limit_threads": "threads",
 }
 
 __all__ = ["__version__", *sorted(_EXPORTS)]

@@ -28,8 +28,9 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-from sklearn.base import BaseEstimator, TransformerMixin
 
+from .choices import BINARIZATION_MODES
+from .estimator import TransformerBase
 from .exceptions import FormatError, NotFittedError
 from .io import load_npz, save_npz
 from .validation import check_bool, check_choice, check_int
@@ -41,7 +42,7 @@ __all__ = ["DescriptorBinarizer", "repeatability", "estimate_detector_model"]
 BINARIZER_KIND = "descriptor_binarizer"
 BINARIZER_VERSION = 1
 #: Binarisation modes (also :data:`fabplace.presets.BINARIZATION_MODES`).
-MODES = ("quantile_onehot", "median", "nonzero")
+MODES = BINARIZATION_MODES  # declared once in fabplace.choices
 # Edges closer than this fraction of a dimension's training range are one edge: float
 # noise in normalised histograms must not create bins of zero width (sklearn uses 1e-8).
 _EDGE_RTOL = 1e-8
@@ -116,7 +117,7 @@ def _quantile_edges(col_sorted: np.ndarray, k: int) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------
-class DescriptorBinarizer(TransformerMixin, BaseEstimator):
+class DescriptorBinarizer(TransformerBase):
     """Turn continuous global descriptors into binary FAB-MAP observation bits.
 
     Parameters

@@ -13,8 +13,6 @@ from collections import deque
 from pathlib import Path
 
 import numpy as np
-import scipy.sparse as sp
-from sklearn.base import BaseEstimator
 
 from ._kernels.mutual_info import (
     _mirror_upper_jit,
@@ -22,6 +20,7 @@ from ._kernels.mutual_info import (
     _prim_max_forest_jit,
     _sparse_cooccurrence_jit,
 )
+from .estimator import EstimatorBase
 from .exceptions import FormatError, NotFittedError
 from .threads import limit_threads
 from .io import HeaderParams, float_array, int_array, load_npz, save_npz
@@ -75,6 +74,8 @@ def _cooccurrence_counts(X):
     costing sum_rows nnz^2 / 2; dense data through float32 BLAS on column blocks of the upper
     triangle (exact for block counts < 2**24), never holding a float V x V product.
     """
+    import scipy.sparse as sp  # here, not at module level: loading a tree needs no scipy
+
     n, V = X.shape
     C = np.zeros((V, V), dtype=_count_dtype(n))
     if sp.issparse(X):
@@ -169,6 +170,7 @@ def _spanning_forest_networkx(MI, threshold):
 
 def _spanning_forest_scipy(MI, threshold):
     """scipy's Kruskal on (max MI + 1e-9) - MI (``MI`` is only read)."""
+    import scipy.sparse as sp
     from scipy.sparse.csgraph import minimum_spanning_tree
 
     V = MI.shape[0]
@@ -300,7 +302,7 @@ def _check_prob(name, a, V):
 
 
 # --------------------------------------------------------------------------------------
-class ChowLiuTree(BaseEstimator):
+class ChowLiuTree(EstimatorBase):
     """Chow-Liu tree (maximum mutual-information spanning tree) over binary observations.
 
     Parameters

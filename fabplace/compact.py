@@ -21,6 +21,7 @@ from typing import Any
 
 import numpy as np
 
+from .choices import CLUSTER_METHODS
 from .clustering import SelfOrganizingMap, SpectralClustering, check_n_clusters
 from .descriptors.distances import check_metric
 from .exceptions import FormatError
@@ -34,7 +35,7 @@ __all__ = ["CompactMap", "build_compact_map", "METHODS", "as_descriptors", "chec
 FORMAT_VERSION = 1
 _KIND = "compact_map"
 #: Builders accepted by :func:`build_compact_map`.
-METHODS = ("spectral", "som", "downsample")
+METHODS = CLUSTER_METHODS  # declared once in fabplace.choices
 #: Label of an image that belongs to no cluster (the non-kept images of "downsample").
 EXCLUDED = -1
 

@@ -17,6 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
+from .choices import NEW_PLACE_MODELS, VARIANTS
 from .exceptions import FabplaceError
 from .validation import is_jsonable
 
@@ -95,11 +96,11 @@ SCHEMA: dict[str, Any] = {
     "fabmap": {
         "variant": Option("str", "fabmap1", "inference: fabmap1 (exact FAB-MAP 1.0), fabmap2 (inverted "
                           "index), lut / fbo (openFABMAP's look-up-table and fast bail-out)",
-                          choices=("fabmap1", "fabmap2", "lut", "fbo")),
+                          choices=VARIANTS),
         "model": Option("str", "chow_liu", "appearance model of the words",
                         choices=("chow_liu", "naive_bayes")),
         "new_place": Option("str", "mean_field", "new-place model (sampled needs training observations)",
-                            choices=("mean_field", "sampled")),
+                            choices=NEW_PLACE_MODELS),
         "p_obs_given_exists": _prob(0.39, "detector p(z=1 | e=1): a present word is seen", low_open=True),
         "p_obs_given_absent": _prob(0.005, "detector p(z=1 | e=0): an absent word is seen (false positive)",
                                     high_open=True),

@@ -42,6 +42,7 @@ from typing import Sequence
 import cv2
 import numpy as np
 
+from .choices import BAD_IMAGE_POLICIES  # declared once there
 from .exceptions import FabplaceError, ImageError, NotFittedError
 from .features import Features, make_extractor
 from .images import DEFAULT_MAX_SIDE, ImageInfo, as_image, as_rgb, check_max_side, limit_side, read_image_info
@@ -56,7 +57,6 @@ ENCODER_KIND = "observation_encoder"
 ENCODER_VERSION = 1
 
 #: What :meth:`ObservationEncoder.encode_batch` does with a frame it cannot encode.
-BAD_IMAGE_POLICIES = ("error", "skip")
 
 
 @dataclass(frozen=True)

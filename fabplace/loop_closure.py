@@ -50,9 +50,10 @@ from scipy.special import logsumexp
 
 from .exceptions import FormatError
 from .features import Features
-from .geometry import GeometricCheck, verify_pair
+from .geometry import GeometricCheck, verify_candidates
 from .io import load_npz, save_npz
 from .place_map import PlaceMap, place_match
+from .posterior import top_k
 from .verification_store import VerificationStore
 
 logger = logging.getLogger(__name__)
@@ -68,21 +69,6 @@ _STATE_PARAMS = (
     "motion_bias", "random_state", "descriptor_weight", "similarity", "sequence_length",
     "sequence_temperature", "sequence_contrast_window",
 )
-
-
-def _top_k_stable(values: np.ndarray, k: int) -> np.ndarray:
-    """Indices of the ``k`` largest values, largest first, ties by lower index.
-
-    The same answer as ``np.argsort(-values, kind="stable")[:k]`` in O(n + k log k) instead
-    of O(n log n): the map grows by one place per frame, so a full sort per frame dominates
-    long runs.
-    """
-    n = values.size
-    if n <= k:
-        return np.argsort(-values, kind="stable")
-    kth = np.partition(values, n - k)[n - k]  # the k-th largest value
-    cand = np.flatnonzero(values >= kth)  # ascending indices: ties stay in index order
-    return cand[np.argsort(-values[cand], kind="stable")][:k]
 
 
 @dataclass(frozen=True)
@@ -481,21 +467,19 @@ class LoopClosureDetector:
         verified = True
         if best >= 0 and self.geometric_verification:
             # try the most probable places in turn; the first that passes is the candidate
-            order = _top_k_stable(log_post[1:], self.verify_top_k)
+            order = top_k(log_post[1:], self.verify_top_k)
             if self.lazy_verification:
                 # only a candidate at or above the threshold can be accepted
                 order = order[probs[1 + order] >= self.threshold]
-            verified = False
-            for cand in order:
-                check = verify_pair(
-                    features, self.verification_store.get(int(cand)), ratio=self.ratio,
-                    min_inliers=self.min_inliers, random_state=self.random_state,
-                )
-                if geometric is None or check.accepted:
-                    geometric, best = check, int(cand)
-                if check.accepted:
-                    verified = True
-                    break
+            place, geometric = verify_candidates(
+                features, order, self.verification_store.get, ratio=self.ratio,
+                min_inliers=self.min_inliers, random_state=self.random_state,
+            )
+            verified = place >= 0
+            if verified:
+                best = place
+            elif geometric is not None:  # none passed: report the most probable one's check
+                best = int(order[0])
         if best >= 0:
             others = np.delete(log_post, 1 + best)
             log_odds = float(log_post[1 + best] - logsumexp(others)) if others.size else np.inf

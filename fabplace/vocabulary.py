@@ -20,10 +20,10 @@ from pathlib import Path
 from typing import Any, Iterable
 
 import numpy as np
-import scipy.sparse as sp
-from sklearn.base import BaseEstimator
 
 from . import io as _io
+from .choices import VOCABULARY_ALGORITHMS
+from .estimator import EstimatorBase
 from .exceptions import FormatError, NotFittedError
 from .threads import limit_threads
 from .validation import check_choice, check_int, check_random_state, jsonable_random_state
@@ -35,7 +35,7 @@ __all__ = ["Vocabulary"]
 FORMAT_KIND = "vocabulary"
 FORMAT_VERSION = 1
 _METRICS = ("auto", "euclidean", "hamming")
-_ALGORITHMS = ("minibatch", "hierarchical")
+ALGORITHMS = VOCABULARY_ALGORITHMS  # declared once in fabplace.choices
 # Lloyd rounds of one hierarchical node stop when the inertia improves by less than this.
 _LLOYD_TOL = 1e-4
 # Above this many (descriptor, word) pairs the parallel Hamming kernel is worth its threads.
@@ -216,6 +216,8 @@ def _assign_f32(x: np.ndarray, centres: np.ndarray, x2: np.ndarray):
 
 def _centroids(x: np.ndarray, labels: np.ndarray, k: int, old: np.ndarray) -> np.ndarray:
     """Mean of each cluster (float64 sums in a fixed order: deterministic); empty keep ``old``."""
+    import scipy.sparse as sp  # here, not at module level: loading a vocabulary needs no scipy
+
     n = x.shape[0]
     sums = np.zeros((k, x.shape[1]), dtype=np.float64)
     step = 65536  # float64 copies of x one block at a time
@@ -385,7 +387,7 @@ def _fit_hierarchical(x, k, branching, max_iter, n_init, batch_size, rng):
 
 
 # ----------------------------------------------------------------------------- estimator
-class Vocabulary(BaseEstimator):
+class Vocabulary(EstimatorBase):
     """Visual vocabulary of ``n_words`` words over local descriptors.
 
     Parameters
@@ -503,7 +505,7 @@ class Vocabulary(BaseEstimator):
         max_iter = check_int("max_iter", self.max_iter, 1)
         n_init = check_int("n_init", self.n_init, 1)
         check_choice("metric", self.metric, _METRICS)
-        check_choice("algorithm", self.algorithm, _ALGORITHMS)
+        check_choice("algorithm", self.algorithm, ALGORITHMS)
         branching = None
         if self.branching is not None:
             branching = check_int("branching", self.branching, 2)
@@ -927,7 +929,7 @@ def _saved_estimator_params(p, valid: set) -> dict:
     if "metric" in p:
         est["metric"] = p.choice("metric", _METRICS)
     if "algorithm" in p:
-        est["algorithm"] = p.choice("algorithm", _ALGORITHMS)
+        est["algorithm"] = p.choice("algorithm", ALGORITHMS)
     if "branching" in p:
         est["branching"] = p.integer("branching", low=2, none_ok=True)
     if "random_state" in p:  # what numpy's RandomState accepts as a seed

@@ -44,7 +44,6 @@ from fabplace.evaluation import cached_stages  # noqa: E402
 from fabplace.evaluation.compact_eval import SPLIT_PRESETS, LocalizationSplit, load_split  # noqa: E402
 from fabplace.evaluation.report import markdown_table, write_csv  # noqa: E402
 from fabplace.presets import PRESET_DESCRIPTOR_PARAMS  # noqa: E402
-from fabplace.progress import progress_bar  # noqa: E402,F401  (used by the experiments)
 
 #: Default data folder: <repo>/../shared/data (the tests' convention).
 DATA_ROOT = Path(__file__).resolve().parents[2] / "shared" / "data"
@@ -227,6 +226,13 @@ def plt():
     import matplotlib.pyplot as _plt
 
     return _plt
+
+
+def save_plot(fig, path: Path) -> None:
+    """Lay out, write (PNG, 110 dpi) and close one experiment figure."""
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt().close(fig)
 
 
 class Stopwatch:

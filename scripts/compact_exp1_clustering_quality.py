@@ -16,6 +16,7 @@ import compact_common as cc  # noqa: I001  (sets the thread limits before numpy)
 import numpy as np
 
 from fabplace.clustering import moment_of_inertia, silhouette
+from fabplace.progress import progress_bar
 
 NAME = "compact_exp1_clustering_quality"
 METHODS = ("spectral", "som")
@@ -44,7 +45,7 @@ def main(argv=None):
             X = D[dn][0]
             for method in METHODS:
                 metric = args.metric if method == "spectral" else "euclidean"
-                for nc in cc.progress_bar(grid, desc=f"{p.short} {dn} {method}"):
+                for nc in progress_bar(grid, desc=f"{p.short} {dn} {method}"):
                     if nc >= p.n_map:
                         continue
                     cm, sec = cc.cached_compact_map(X, nc, method=method, metric=metric,
@@ -172,9 +173,7 @@ def _plot(rows, protos, out, sil_d):
                 ax.grid(alpha=0.3)
         axes[0, 0].legend(fontsize=7)
         fig.suptitle("frame index = position proxy (no metric positions)", fontsize=9)
-        fig.tight_layout()
-        fig.savefig(out / fname, dpi=110)
-        plt.close(fig)
+        cc.save_plot(fig, out / fname)
 
     grid_plot([("inertia_points_frames", "inertia of points [frames]"),
                ("silhouette_points", "silhouette of points (frame idx)"),

@@ -19,6 +19,7 @@ import numpy as np
 
 from fabplace.evaluation.metrics import cluster_hit_rate, frame_error, top1_accuracy
 from fabplace.hierarchical import HierarchicalLocalizer, brute_force_localize
+from fabplace.progress import progress_bar
 
 NAME = "compact_exp2_localisation"
 
@@ -72,7 +73,7 @@ def main(argv=None):
             Xm, Xq = D[dn]
             for metric in metrics:
                 rows.append(evaluate(p, Xm, Xq, metric, None, args.cache, dn))
-                for nc in cc.progress_bar(grid, desc=f"{p.short} {dn} {metric}"):
+                for nc in progress_bar(grid, desc=f"{p.short} {dn} {metric}"):
                     if nc < p.n_map:
                         rows.append(evaluate(p, Xm, Xq, metric, nc, args.cache, dn))
     cols = ["dataset", "descriptor", "metric", "method", "n_c", "N", "accuracy", "accuracy_alt",
@@ -182,9 +183,7 @@ def _plot(rows, protos, metrics, out):
                         ax.set_yscale("log")
                     ax.grid(alpha=0.3)
         axes[0, 0].legend(fontsize=7)
-        fig.tight_layout()
-        fig.savefig(out / fname, dpi=110)
-        plt.close(fig)
+        cc.save_plot(fig, out / fname)
 
 
 if __name__ == "__main__":

@@ -15,6 +15,8 @@ import compact_common as cc  # noqa: I001  (sets the thread limits before numpy)
 
 import numpy as np
 
+from fabplace.progress import progress_bar
+
 from compact_exp2_localisation import evaluate
 
 NAME = "compact_exp3_vs_downsampled"
@@ -36,7 +38,7 @@ def main(argv=None):
                 b = evaluate(p, Xm, Xq, metric, None, args.cache, dn, timing=False)
                 b["compared_at"] = "reference"
                 rows.append(b)
-                for nc in cc.progress_bar(grid, desc=f"{p.short} {dn} {metric}"):
+                for nc in progress_bar(grid, desc=f"{p.short} {dn} {metric}"):
                     if nc >= p.n_map:
                         continue
                     s = evaluate(p, Xm, Xq, metric, nc, args.cache, dn, method="spectral", timing=False)
@@ -116,9 +118,7 @@ def _plot(rows, protos, out, metric):
             ax.set_xlabel("n_c")
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / f"{NAME}.png", dpi=110)
-    plt.close(fig)
+    cc.save_plot(fig, out / f"{NAME}.png")
 
 
 if __name__ == "__main__":

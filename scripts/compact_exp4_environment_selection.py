@@ -22,6 +22,7 @@ import numpy as np
 
 from fabplace.compact import CompactMap
 from fabplace.hierarchical import EnvironmentLocalizer, HierarchicalLocalizer
+from fabplace.progress import progress_bar
 
 NAME = "compact_exp4_environment_selection"
 HALF = 230
@@ -75,7 +76,7 @@ def main(argv=None):
             src = np.concatenate([np.full(p.n_query, k) for k, p in enumerate(protos)])
             ok_env = np.vstack([true_envs(p, envs) for p in protos])
             for metric in args.metrics:
-                for nc in cc.progress_bar([*grid, None], desc=f"{setting} {dn} {metric}"):
+                for nc in progress_bar([*grid, None], desc=f"{setting} {dn} {metric}"):
                     maps = []
                     for name, ds, cols in envs:
                         p = next(q for q in protos if q.name == ds)
@@ -190,9 +191,7 @@ def _plot(rows, protos, out, metric):
             ax.set_xlabel("n_c per map (dashed: localisation after selection)", fontsize=8)
             ax.grid(alpha=0.3)
     axes[0, 0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / f"{NAME}.png", dpi=110)
-    plt.close(fig)
+    cc.save_plot(fig, out / f"{NAME}.png")
 
 
 if __name__ == "__main__":

@@ -23,6 +23,7 @@ from fabplace.evaluation.cached_stages import bow_observations
 from fabplace.evaluation.metrics import cluster_hit_rate, frame_error
 from fabplace.evaluation.protocol import build_fabmap, traverse_metrics
 from fabplace.hierarchical import HierarchicalFabMap, build_cluster_fabmap
+from fabplace.progress import progress_bar
 from fabplace.training import load_models
 
 NAME = "compact_exp5_fabmap"
@@ -71,7 +72,7 @@ def main(argv=None):
         grid = NC[p.name][:2] if args.quick else NC[p.name]
         for source in ("gist", "bow"):
             X = D["gist"][0] if source == "gist" else Zm.astype(np.float64)
-            for nc in cc.progress_bar(grid, desc=f"{p.short} {source}"):
+            for nc in progress_bar(grid, desc=f"{p.short} {source}"):
                 cm, sec = cc.cached_compact_map(X, nc, method="spectral", metric="cosine",
                                                 cache_dir=args.cache, tag=f"{p.short}_{source}")
                 cf = build_cluster_fabmap(models.tree, Zm, cm.labels, **fabmap_kwargs(config))
@@ -147,9 +148,7 @@ def _plot(rows, protos, out):
             ax.set_xlabel("n_c")
             ax.grid(alpha=0.3)
         axes[i, 0].legend(fontsize=7)
-    fig.tight_layout()
-    fig.savefig(out / f"{NAME}.png", dpi=110)
-    plt.close(fig)
+    cc.save_plot(fig, out / f"{NAME}.png")
 
 
 if __name__ == "__main__":

@@ -18,7 +18,8 @@ from fabplace.exceptions import FormatError
 from fabplace.fabmap import FabMap
 from fabplace.fabmap2 import FabMap2
 from fabplace.features import Features
-from fabplace.loop_closure import LoopClosureDetector, _top_k_stable
+from fabplace.loop_closure import LoopClosureDetector
+from fabplace.posterior import top_k
 from fabplace.verification_store import VerificationStore
 
 V = 120
@@ -170,7 +171,7 @@ def test_state_needs_an_integer_seed(tree):
        st.integers(1, 8))
 def test_top_k_stable_is_the_stable_argsort_prefix(values, k):
     x = np.array(values, dtype=np.float64)
-    np.testing.assert_array_equal(_top_k_stable(x, k), np.argsort(-x, kind="stable")[:k])
+    np.testing.assert_array_equal(top_k(x, k), np.argsort(-x, kind="stable")[:k])
 
 
 # ----------------------------------------------------------------------------- the CLI

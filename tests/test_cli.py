@@ -128,13 +128,6 @@ def test_fabmap2_variant_gives_the_same_evaluation(tmp_path):
     assert best(d1) == best(d2)
 
 
-def test_variant_choices_match_the_protocol():
-    from fabplace.cli import VARIANTS
-    from fabplace.evaluation import protocol
-
-    assert VARIANTS == protocol.VARIANTS
-
-
 @pytest.mark.parametrize("variant, cls_name", [("lut", "FabMapLUT"), ("fbo", "FabMapFBO"),
                                                ("fabmap2", "FabMap2"), ("fabmap1", "FabMap")])
 def test_build_fabmap_variants(variant, cls_name):

@@ -8,17 +8,24 @@ continuous 2-D X, while ChowLiuTree takes binary observations and Vocabulary.tra
 one descriptor array per image; for those, the second half of this file runs the same
 property on the input the estimator is made for.
 
+The three estimators do not inherit from ``sklearn.base.BaseEstimator``: their base is
+:mod:`fabplace.estimator`, so that loading them needs no scikit-learn. No check fails for that
+reason (none is listed below as such); scikit-learn only warns when it collects the checks,
+and that one warning is silenced here.
+
 The descriptors (``fabplace.descriptors``) and feature extractors take images, not X, and are
 not scikit-learn estimators; they are not checked here.
 """
 from __future__ import annotations
 
 import pickle
+import warnings
 
 import numpy as np
 import pytest
 import sklearn
-from sklearn.base import TransformerMixin, clone
+from sklearn.base import BaseEstimator, TransformerMixin, clone
+from sklearn.utils import get_tags
 
 from fabplace.binarize import DescriptorBinarizer
 from fabplace.chow_liu import ChowLiuTree
@@ -125,8 +132,15 @@ def _expected_failed_checks(estimator):
     return BINARIZER_EXPECTED
 
 
-@parametrize_with_checks(ESTIMATORS, expected_failed_checks=_expected_failed_checks,
-                         xfail_strict=True)
+with warnings.catch_warnings():
+    # "Estimator X does not inherit from `sklearn.base.BaseEstimator`": by design, see above
+    warnings.filterwarnings("ignore", message="Estimator .* does not inherit from",
+                            category=UserWarning)
+    _CHECKS = parametrize_with_checks(ESTIMATORS, expected_failed_checks=_expected_failed_checks,
+                                      xfail_strict=True)
+
+
+@_CHECKS
 def test_sklearn_estimator_checks(estimator, check):
     check(estimator)
 
@@ -134,9 +148,13 @@ def test_sklearn_estimator_checks(estimator, check):
 def test_transformers_declare_transformer_tags():
     """DescriptorBinarizer is a transformer (fit and transform take the same X). Vocabulary is
     not: ``fit`` takes stacked descriptors (n, D), ``transform`` one array per image, so
-    TransformerMixin's ``fit_transform(X) = fit(X).transform(X)`` would be wrong for it."""
-    assert issubclass(DescriptorBinarizer, TransformerMixin)
-    assert not issubclass(Vocabulary, TransformerMixin)
+    TransformerMixin's ``fit_transform(X) = fit(X).transform(X)`` would be wrong for it.
+    scikit-learn sees this through the tags (none of the three is a BaseEstimator)."""
+    assert get_tags(DescriptorBinarizer()).transformer_tags is not None
+    assert get_tags(Vocabulary()).transformer_tags is None
+    assert get_tags(ChowLiuTree()).transformer_tags is None
+    for cls in (DescriptorBinarizer, Vocabulary, ChowLiuTree):
+        assert not issubclass(cls, (BaseEstimator, TransformerMixin)), cls
 
 
 # ------------------------------------------------- the same properties, on fitting inputs

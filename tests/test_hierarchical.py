@@ -5,17 +5,19 @@ from fabplace.chow_liu import ChowLiuTree
 from fabplace.compact import CompactMap, build_compact_map
 from fabplace.descriptors.distances import pairwise_distances
 from fabplace.fabmap import FabMap
+from fabplace.evaluation.localization_metrics import (
+    cluster_hit_rate,
+    estimate_positions,
+    localization_error,
+    nearest_position_index,
+    place_accuracy,
+)
 from fabplace.hierarchical import (
     EnvironmentLocalizer,
     HierarchicalFabMap,
     HierarchicalLocalizer,
     brute_force_localize,
     build_cluster_fabmap,
-    cluster_hit_rate,
-    estimate_positions,
-    localization_error,
-    nearest_position_index,
-    place_accuracy,
     select_environment,
 )
 from fabplace.posterior import log_posterior
@@ -415,7 +417,7 @@ def test_hierarchical_fabmap_input_errors(tree):
 
 def test_place_accuracy_equals_the_evaluation_metric():
     from fabplace.evaluation.metrics import top1_accuracy
-    from fabplace.hierarchical import place_accuracy as acc
+    from fabplace.evaluation.localization_metrics import place_accuracy as acc
 
     rng = np.random.default_rng(5)
     gt = rng.random((40, 30)) < 0.1
@@ -424,3 +426,17 @@ def test_place_accuracy_equals_the_evaluation_metric():
     assert acc(idx, gt) == top1_accuracy(idx, gt)
     with pytest.raises(ValueError):
         acc(np.array([0, 31]), np.ones((2, 30), bool))
+
+
+@pytest.mark.parametrize("method", ["spectral", "downsample"])
+def test_cluster_hit_rate_against_brute_force(method):
+    """One true image per query: hit when its cluster (never 'no cluster') was searched."""
+    rng = np.random.default_rng(1)
+    X, Q = rng.normal(size=(40, 5)), rng.normal(size=(15, 5))
+    cm = build_compact_map(X, 8, method=method, random_state=0)
+    r = HierarchicalLocalizer(cm, top_k=2).localize(Q)
+    for t in (rng.integers(0, 40, 15), r.map_index):  # random truths, and the chosen images (always hit)
+        lab = cm.labels[t]
+        expected = np.mean([lab[i] >= 0 and lab[i] in r.clusters[i] for i in range(15)])
+        assert cluster_hit_rate(r, cm, t) == pytest.approx(expected)
+    assert cluster_hit_rate(r, cm, r.map_index) == pytest.approx(1.0)

@@ -188,7 +188,7 @@ def test_lazy_verification_accepts_exactly_the_same_loops(monkeypatch):
     """Real images (the embedded lip6 sample): lazy RANSAC changes scores, not decisions."""
     from importlib import resources
 
-    import fabplace.loop_closure as lc
+    import fabplace.geometry as geometry
     from fabplace.datasets import load_dataset
     from fabplace.training import load_models
 
@@ -196,13 +196,13 @@ def test_lazy_verification_accepts_exactly_the_same_loops(monkeypatch):
     models = load_models(name="bow")
     obs, feats = models.encoder.encode_many(ds.map_images)
     calls = {"n": 0}
-    real_verify = lc.verify_pair
+    real_verify = geometry.verify_pair  # the detector verifies through geometry.verify_candidates
 
     def counting(*a, **k):
         calls["n"] += 1
         return real_verify(*a, **k)
 
-    monkeypatch.setattr(lc, "verify_pair", counting)
+    monkeypatch.setattr(geometry, "verify_pair", counting)
     runs = {}
     for lazy in (False, True):
         calls["n"] = 0

@@ -16,13 +16,13 @@ import logging
 
 import numpy as np
 
+from ..choices import METRICS  # the metric names, declared once there
 from ..validation import check_choice, check_matrix
 
 logger = logging.getLogger(__name__)
 
 __all__ = ["METRICS", "check_metric", "pairwise_distances", "nearest"]
 
-METRICS = ("euclidean", "cosine", "correlation")
 
 #: Distance given to a pair whose cosine / correlation is undefined (ALGORITHMS.md
 #: section 7: "the maximum distance (1 for cosine and correlation)"; 1 is also the

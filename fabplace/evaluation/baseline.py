@@ -12,6 +12,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from ..choices import BASELINES  # declared once there
 from ..descriptors import Thumbnail
 from ..fusion import similarity_matrix
 from .metrics import dilate_ground_truth, recall_at_k, top1_accuracy
@@ -19,7 +20,6 @@ from .metrics import dilate_ground_truth, recall_at_k, top1_accuracy
 __all__ = ["BASELINES", "thumbnail_descriptor", "baseline_metrics"]
 
 #: Baselines offered by ``fabplace evaluate --baseline``.
-BASELINES = ("thumbnail",)
 
 
 def thumbnail_descriptor() -> Thumbnail:

@@ -6,7 +6,6 @@ import hashlib
 import json
 import logging
 import os
-import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Sequence
 
@@ -542,19 +541,21 @@ def localize_traverse(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Build a map from the reference run and compare every query with it (no insertion).
 
+    :func:`fabplace.batch.compare_to_map` once the reference run is in the empty map.
+
     Returns
     -------
     log_likelihood : ndarray of shape (n_query, 1 + n_map)
         Column 0 = new place, column j + 1 = reference image j.
     ms_per_query : ndarray of shape (n_query,)
+        Wall time of each query's comparison and posterior.
     """
+    from ..batch import compare_to_map
+
     if fabmap.n_places:
         raise ValueError("localize_traverse needs an empty map")
     fabmap.add(map_observations, frame_ids=list(range(len(map_observations))))
-    rows = []
-    times = []
-    for i in progress_bar(range(len(query_observations)), enabled=progress, desc="localising"):
-        t0 = time.perf_counter()
-        rows.append(fabmap.compare(query_observations[i][None, :])[0])
-        times.append((time.perf_counter() - t0) * 1e3)
-    return np.vstack(rows) if rows else np.zeros((0, 1 + fabmap.n_places)), np.asarray(times)
+    if len(query_observations) == 0:
+        return np.zeros((0, 1 + fabmap.n_places)), np.zeros(0)
+    result = compare_to_map(fabmap, query_observations, progress=progress)
+    return result.log_likelihood, result.compare_seconds * 1e3

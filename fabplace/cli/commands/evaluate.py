@@ -1,0 +1,127 @@
+"""``fabplace evaluate``: accuracy and precision-recall on a dataset folder (flat or hierarchical)."""
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+from ... import choices
+from ..options import (
+    NONNEG_INT,
+    POS_INT,
+    add_common,
+    add_compact_options,
+    add_config,
+    add_image_options,
+    add_models,
+    compact_inputs,
+    config_from_args,
+    image_config,
+    models_from_args,
+    n_clusters_from_args,
+)
+
+logger = logging.getLogger("fabplace.cli")
+
+NAME = "evaluate"
+#: Output paths checked before the work starts: (attribute, flag, is_folder).
+OUTPUTS = [('out', '--out', True)]
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser("evaluate", help="accuracy / precision-recall on a dataset in layout v1",
+                       description="Evaluate on a dataset folder (layout v1: dataset.json + images + "
+                                   "ground truth). Sequences: online loop closure with a window; traverses: "
+                                   "queries localised against the reference run.")
+    p.add_argument("dataset", help="dataset folder")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--tolerance", type=NONNEG_INT, help="match tolerance in frames (default: the dataset's)")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--adapt", action="store_true",
+                   help="fit the models to the map: keep the vocabulary, refit the global-descriptor "
+                        "binarizers and the Chow-Liu tree on the reference run (never on the queries)")
+    p.add_argument("--baseline", choices=choices.BASELINES,
+                   help="also run a baseline in the same run and show it beside the method: "
+                        "thumbnail = 16x12 grey thumbnail, nearest reference by correlation")
+    p.add_argument("--hierarchical", action="store_true",
+                   help="localise the queries in a compact map of global descriptors (coarse: nearest "
+                        "cluster representative, fine: nearest image inside) against flat nearest neighbour; "
+                        "options below")
+    p.add_argument("--top-k-clusters", type=POS_INT, default=1, help="with --hierarchical: clusters searched (default 1)")
+    add_image_options(p, on_bad_image="error")
+    add_compact_options(p, seed=False)
+    add_models(p)
+    add_config(p)
+    add_common(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ...datasets import load_dataset
+    from ...evaluation.run import evaluate_dataset
+
+    if args.hierarchical:
+        return _cmd_evaluate_hierarchical(args)
+    cfg = config_from_args(args)
+    dataset = load_dataset(args.dataset)
+    models = models_from_args(args)
+    if args.adapt:
+        from ...training import adapt_models
+
+        if dataset.kind != "traverses":
+            raise SystemExit("fabplace evaluate: --adapt needs a map side known before the queries (a "
+                             f"traverses dataset's reference run); {dataset.name} is a single sequence")
+        if cfg["fabmap"]["new_place"] == "sampled":
+            raise SystemExit("fabplace evaluate: --adapt with --new-place sampled would sample the new place "
+                             "from the map itself; use the mean-field new place")
+        models = adapt_models(models, dataset.map_images, progress=not args.quiet, what="reference run")
+    evaluate_dataset(dataset, models, image_config(args, cfg), args.out, progress=not args.quiet,
+                     plots=not args.no_plots, baseline=args.baseline, on_bad_image=args.on_bad_image)
+    print((Path(args.out) / "metrics.md").read_text())
+    print(f"models: {models.source}")
+    print(f"outputs in {args.out}: metrics.json, metrics.md, metrics.csv, detections.csv"
+          + ("" if args.no_plots else ", pr_curve.png, posterior_matrix.png"))
+    return 0
+
+
+
+
+
+
+
+
+
+
+def _cmd_evaluate_hierarchical(args) -> int:
+    from ...evaluation.compact_eval import compute_descriptors, evaluate_compact, plot_clusters
+    from ...evaluation.report import markdown_table, write_csv, write_json
+    from ...io import atomic_write
+
+    split = compact_inputs(args)
+    if split is None:
+        raise SystemExit(f"fabplace evaluate --hierarchical: {args.dataset} is not a dataset folder (dataset.json)")
+    X = compute_descriptors(split.map_images, args.descriptor, progress=not args.quiet)
+    Q = compute_descriptors(split.query_images, args.descriptor, progress=not args.quiet)
+    cm, m = evaluate_compact(split, X, Q, n_clusters=n_clusters_from_args(args, len(split.map_images)),
+                             method=args.method, metric=args.metric, top_k=args.top_k_clusters,
+                             random_state=args.seed)
+    m["descriptor"] = args.descriptor
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    cm.save(out / "compact_map.npz")
+    write_json(out / "metrics.json", m)
+    keys = ["accuracy", "accuracy_strict", "cluster_hit_rate", "distance_evaluations_per_query", "ms_per_query"]
+    rows = [{"localisation": "hierarchical", **{k: m[k] for k in keys}},
+            {"localisation": "flat", "accuracy": m["flat_accuracy"], "accuracy_strict": m["flat_accuracy_strict"],
+             "cluster_hit_rate": None, "distance_evaluations_per_query": m["flat_distance_evaluations_per_query"],
+             "ms_per_query": m["flat_ms_per_query"]}]
+    write_csv(out / "metrics.csv", rows)
+    md = (f"# Hierarchical localisation: {args.descriptor}, {args.method}, {cm.n_clusters} clusters, "
+          f"{args.metric}, top {args.top_k_clusters}\n\n{m['protocol']}; tolerance ±{m['tolerance']} frames. "
+          "No metric positions: accuracy is place-match accuracy under the dataset's ground truth.\n\n"
+          + markdown_table(rows))
+    with atomic_write(out / "metrics.md", "w") as fh:
+        fh.write(md)
+    plot_clusters(cm, out / "clusters.png")
+    print(md, end="")
+    print(f"outputs in {out}: metrics.json, metrics.md, metrics.csv, compact_map.npz, clusters.png")
+    return 0

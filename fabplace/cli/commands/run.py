@@ -1,0 +1,202 @@
+"""``fabplace run``: online loop closure over an image folder, or openFABMAP's batch mode on matrices."""
+from __future__ import annotations
+
+import logging
+import time
+from pathlib import Path
+
+
+from ..inputs import is_matrix_file, list_images, load_tree
+from ..options import (
+    NONNEG_INT,
+    add_common,
+    add_config,
+    add_image_options,
+    add_models,
+    config_from_args,
+    image_config,
+    models_from_args,
+)
+
+logger = logging.getLogger("fabplace.cli")
+
+NAME = "run"
+#: Output paths checked before the work starts: (attribute, flag, is_folder).
+OUTPUTS = [('out', '--out', True)]
+
+
+def add_parser(sub) -> None:
+    p = sub.add_parser(
+        "run", help="online loop closure over an image folder, or batch FAB-MAP on observation matrices",
+        description="Images: process them in sorted-name order as one online sequence (detections.csv, "
+                    "map.npz). Observation matrices (--observations TEST.npy|.npz|.yml): openFABMAP's "
+                    "batch mode, each row compared with the new place and all earlier rows, then added "
+                    "(or with --map-observations: against a fixed map); writes posteriors.npy "
+                    "(n, n+1; column 0 = new place, column j+1 = place j), log_likelihoods.npy, "
+                    "results.txt (openFABMAP's text layout), timings.csv and summary.json.",
+        epilog="Example: fabplace run --observations test.npy --train-observations train.npy "
+               "--variant fabmap2 --out out/")
+    p.add_argument("images", nargs="?", help="image folder (or dataset folder)")
+    p.add_argument("--out", required=True, help="output folder")
+    p.add_argument("--train-observations", metavar="FILE",
+                   help="training observation matrix (.npy / .npz / openFABMAP BOWImageDescs .yml): "
+                        "learns the tree when --tree is absent, and feeds --new-place sampled")
+    p.add_argument("--map-observations", metavar="FILE",
+                   help="fixed map observation matrix: score every --observations row against it")
+    p.add_argument("--tree", metavar="FILE", help="Chow-Liu tree (.npz from `fabplace tree`, or "
+                   "openFABMAP's ChowLiuTree .yml) for --observations")
+    p.add_argument("--adapt", action="store_true",
+                   help="with --map-observations: learn the Chow-Liu tree from the map rows (never the queries)")
+    p.add_argument("--checkpoint-every", type=NONNEG_INT, default=0, metavar="N",
+                   help="images: save the run so far to OUT/checkpoint.npz every N frames (atomically), so "
+                        "that --resume can continue it after a crash or kill (default 0: no checkpoints)")
+    p.add_argument("--resume", action="store_true",
+                   help="images: continue the run from OUT/checkpoint.npz; refused if the images, models or "
+                        "settings differ. The result is the same as an uninterrupted run")
+    add_image_options(p, on_bad_image="skip")
+    add_models(p)
+    add_config(p)
+    add_common(p)
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from ...evaluation.protocol import (build_descriptor, build_detector, build_fabmap, encode_frames,
+                                      load_run_checkpoint, run_fingerprint, run_frames, save_run_checkpoint)
+    from ...evaluation.report import write_csv
+    from ...verification_store import VerificationStore
+
+    cfg = config_from_args(args)
+    if is_matrix_file(getattr(args, "observations", None)):
+        if getattr(args, "checkpoint_every", None) or getattr(args, "resume", False):
+            raise SystemExit("fabplace run: --checkpoint-every and --resume are for image folders; a run over "
+                             "observation matrices (--observations FILE) is one batch comparison")
+        return _cmd_run_matrices(args, cfg)
+    for flag in ("train_observations", "map_observations", "tree", "adapt"):
+        if getattr(args, flag, None):
+            raise SystemExit(f"fabplace run: --{flag.replace('_', '-')} goes with --observations FILE "
+                             "(an observation matrix), not with images")
+    if not args.images:
+        raise SystemExit("fabplace run: give an image folder, or --observations FILE (an observation matrix)")
+    models = models_from_args(args)
+    images = list_images([args.images])
+    if not models.encoder.uses_words:
+        cfg["loop_closure"]["geometric_verification"] = False
+    from ...evaluation.protocol import is_skipped
+    from ...evaluation.run import image_max_side
+
+    # working resolution (image.max_side); saved with the models, so `query` uses it too
+    models.encoder.max_side = image_max_side(image_config(args, cfg), models.encoder.max_side)
+    gv = cfg["loop_closure"]["geometric_verification"]
+    descriptor = build_descriptor(cfg, "sequence")
+    fabmap = build_fabmap(models.tree, cfg, models.training_observations)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    # frames are encoded and processed one at a time (nothing per frame is kept but the
+    # detector's state); the places' features go to a file, so RAM stays flat on long runs
+    ckpt, store_path = out / "checkpoint.npz", out / "checkpoint.store"
+    every = int(getattr(args, "checkpoint_every", 0) or 0)
+    if every < 0:
+        raise SystemExit(f"fabplace run: --checkpoint-every must be >= 0 frames (0 = none), got {every}")
+    fingerprint = run_fingerprint(images, models, cfg)
+    if getattr(args, "resume", False):
+        if not ckpt.is_file():
+            raise SystemExit(f"fabplace run: --resume: no checkpoint in {out} ({ckpt.name}); run without --resume")
+        notes: dict = {}
+        detector, results = load_run_checkpoint(ckpt, fabmap, fingerprint, verification_store_path=store_path,
+                                                extra=notes)
+        logger.info("resuming at frame %d of %d from %s", len(results), len(images), ckpt)
+    else:
+        if ckpt.exists():
+            raise SystemExit(f"fabplace run: {ckpt} holds an unfinished run; continue it with --resume, "
+                             "or delete it to start again")
+        detector = build_detector(fabmap, cfg, verification_store=VerificationStore(store_path) if gv else None)
+        results = []
+    skipped: dict[int, str] = {}  # frame -> why it was skipped (--on-bad-image skip)
+    if getattr(args, "resume", False):  # the reasons of frames skipped before the checkpoint
+        skipped.update({int(k): str(v) for k, v in notes.get("skipped", {}).items()})
+    downscaled: list[int] = []  # frames shrunk to the working resolution (this session)
+    frames = encode_frames(models.encoder, images, descriptor=descriptor, features=gv, start=len(results),
+                           on_bad_image=args.on_bad_image, skipped=skipped, downscaled=downscaled)
+    results = run_frames(detector, frames, start=len(results), total=len(images), results=results,
+                         checkpoint_every=every, progress=not args.quiet,
+                         on_checkpoint=lambda det, res: save_run_checkpoint(
+                             ckpt, det, res, fingerprint, extra={"skipped": {str(k): v for k, v in skipped.items()}}))
+    write_csv(out / "detections.csv", [
+        {"frame": r.frame, "image": images[r.frame].name, "best_frame": r.best_frame,
+         "best_image": images[r.best_frame].name if r.best_frame >= 0 else "",
+         "probability": r.probability, "new_place_probability": r.new_place_probability,
+         "log_odds": r.log_odds, "accepted": r.accepted,
+         "status": "skipped" if is_skipped(r) else "ok", "reason": skipped.get(r.frame, "")} for r in results])
+    # frames still inside the window join the map before it is saved
+    detector.flush(keep=0)
+    fabmap.save(out / "map.npz")
+    # the encoder and tree beside the map: `fabplace query` encodes new images the same way
+    from ...training import save_models
+
+    save_models(models, out / "models", params={"source": models.source})
+    if detector.verification_store is not None:
+        detector.verification_store.close()
+    for done in (ckpt, store_path):  # the outputs are complete: nothing left to resume
+        done.unlink(missing_ok=True)
+    n_acc = sum(r.accepted for r in results)
+    n_skip = sum(is_skipped(r) for r in results)
+    print(f"{len(results)} frames, {n_acc} loop closures accepted (p >= {cfg['loop_closure']['threshold']})"
+          + (f"; {n_skip} unreadable frames skipped (status 'skipped' in detections.csv)" if n_skip else ""))
+    if downscaled:
+        print(f"{len(downscaled)} frames larger than {models.encoder.max_side} px were shrunk to that longer "
+              "side (--max-side / image.max_side; saved with the models)")
+    print(f"wrote {out / 'detections.csv'}, {out / 'map.npz'} and {out / 'models'}/")
+    return 0
+
+
+
+
+def _cmd_run_matrices(args, cfg) -> int:
+    """``fabplace run --observations TEST.npy ...``: openFABMAP-style batch comparison."""
+    from ...batch import load_observation_matrix
+    from ...evaluation.matrices import compare_matrices, write_matrix_outputs
+
+    if args.images:
+        raise SystemExit("fabplace run: give an image folder or --observations FILE, not both")
+    Z = load_observation_matrix(args.observations)
+    train = load_observation_matrix(args.train_observations) if args.train_observations else None
+    if getattr(args, "adapt", False):
+        if not args.map_observations or args.tree:
+            raise SystemExit("fabplace run: --adapt learns the tree from --map-observations (the map side); "
+                             "give --map-observations and no --tree")
+        from ...chow_liu import ChowLiuTree
+
+        tree = ChowLiuTree().fit(load_observation_matrix(args.map_observations))
+        logger.info("--adapt: Chow-Liu tree learnt from the map observations")
+    elif args.tree:
+        tree = load_tree(args.tree)
+    elif train is not None:
+        from ...chow_liu import ChowLiuTree
+
+        t0 = time.perf_counter()
+        tree = ChowLiuTree().fit(train)
+        logger.info("Chow-Liu tree from %d training rows in %.2f s", train.shape[0], time.perf_counter() - t0)
+    else:
+        raise SystemExit("fabplace run: --observations needs --tree FILE or --train-observations FILE "
+                         "(to learn the Chow-Liu tree)")
+    for what, X in (("--observations", Z), ("--train-observations", train)):
+        if X is not None and X.shape[1] != tree.n_words_:
+            raise SystemExit(f"fabplace run: {what} has {X.shape[1]} words per row but the tree has "
+                             f"{tree.n_words_}; they must come from the same vocabulary")
+    if cfg["fabmap"]["new_place"] == "sampled" and train is None:
+        raise SystemExit("fabplace run: --new-place sampled needs --train-observations")
+    M = None
+    if args.map_observations:
+        M = load_observation_matrix(args.map_observations)
+        if M.shape[1] != tree.n_words_:
+            raise SystemExit(f"fabplace run: --map-observations has {M.shape[1]} words per row, the tree {tree.n_words_}")
+    matrices = compare_matrices(Z, tree, cfg, training_observations=train, map_observations=M, window=args.window,
+                                progress=not args.quiet)
+    out = Path(args.out)
+    summary, written = write_matrix_outputs(out, matrices, cfg, adapted=bool(getattr(args, "adapt", False)))
+    print(f"{Z.shape[0]} queries x {tree.n_words_} words, variant {summary['variant']}: median "
+          f"{summary['median_compare_ms'] or 0:.3f} ms per query; best hypothesis is the new place for "
+          f"{summary['n_best_new_place']}")
+    print(f"wrote {', '.join(written)} to {out}/")
+    return 0

@@ -1,0 +1,133 @@
+"""What the commands read and write: image lists, frame ranges, output paths, tree files.
+
+Problems with a path or a range stop the command with a one-line reason (``SystemExit``)
+before any work starts.
+"""
+from __future__ import annotations
+
+from pathlib import Path
+
+__all__ = ["IMAGE_SUFFIXES", "list_images", "frame_range", "training_images", "output_dir", "output_file",
+           "probe_writable", "is_matrix_file", "load_tree", "save_tree"]
+
+IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
+
+
+
+def list_images(paths) -> list[Path]:
+    """Files given directly, or the images in given folders (sorted names = capture order)."""
+    out: list[Path] = []
+    for p in map(Path, paths):
+        if p.is_dir():
+            if (p / "dataset.json").exists():
+                from ..datasets import load_dataset
+
+                ds = load_dataset(p)
+                out.extend(ds.map_images)
+                if ds.kind == "traverses":
+                    out.extend(ds.query_images)
+            else:
+                found = sorted(q for q in p.iterdir() if q.suffix.lower() in IMAGE_SUFFIXES)
+                if not found:
+                    raise SystemExit(f"fabplace: no images in {p}")
+                out.extend(found)
+        elif p.exists():
+            out.append(p)
+        else:
+            raise SystemExit(f"fabplace: {p}: no such file or folder")
+    return out
+
+
+def frame_range(text: str | None, n: int, flag: str) -> slice:
+    """``A:B`` (either end optional, Python slice semantics) over ``n`` items; empty ranges refused."""
+    if not text:
+        return slice(None)
+    a, sep, b = text.partition(":")
+    try:
+        start, stop = int(a) if a.strip() else None, int(b) if b.strip() else None
+    except ValueError:
+        raise SystemExit(f"fabplace: {flag} {text}: expected A:B with integers, e.g. 0:460") from None
+    if not sep:
+        raise SystemExit(f"fabplace: {flag} {text}: expected A:B (images A..B-1), e.g. 0:460")
+    chosen = range(n)[slice(start, stop)]
+    if len(chosen) == 0:
+        raise SystemExit(f"fabplace: {flag} {text} selects no images out of {n} (A:B takes images A..B-1, "
+                         "so A must be below B and below the number of images)")
+    return slice(start, stop)
+
+
+def training_images(paths, frames: str | None, flag: str = "--frames") -> list[Path]:
+    images = list_images(paths)
+    return images[frame_range(frames, len(images), flag)]
+
+
+def output_dir(path, flag: str = "--out") -> Path:
+    """Create the output folder ``path`` now, before any work, or stop with a one-line reason."""
+    out = Path(path)
+    if out.exists() and not out.is_dir():
+        raise SystemExit(f"fabplace: {flag} {out} exists and is not a folder")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SystemExit(f"fabplace: {flag} {out}: cannot create the output folder ({exc.strerror or exc})") from None
+    probe_writable(out, f"fabplace: {flag} {out}: the output folder is not writable")
+    return out
+
+
+def probe_writable(folder: Path, message: str) -> None:
+    """Create and remove a file in ``folder``: os.access says yes to root even on /proc."""
+    import tempfile
+
+    try:
+        with tempfile.TemporaryFile(dir=folder, prefix=".fabplace-probe-"):
+            pass
+    except OSError as exc:
+        raise SystemExit(f"{message} ({exc.strerror or exc})") from None
+
+
+def output_file(path, flag: str = "--out") -> Path:
+    """Check that the file ``path`` can be written (its folder is created now), before any work."""
+    out = Path(path)
+    if out.is_dir():
+        raise SystemExit(f"fabplace: {flag} {out} is a folder; give a file name")
+    parent = out.parent
+    if parent.exists() and not parent.is_dir():
+        raise SystemExit(f"fabplace: {flag} {out}: {parent} is not a folder")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SystemExit(f"fabplace: {flag} {out}: cannot create {parent} ({exc.strerror or exc})") from None
+    probe_writable(parent, f"fabplace: {flag} {out}: cannot write in {parent}")
+    return out
+
+
+#: Output paths of each command, checked before the work starts: (attribute, flag, is_folder).
+MATRIX_SUFFIXES = (".npy", ".npz", ".yml", ".yaml", ".xml", ".json", ".gz")
+
+
+def is_matrix_file(value) -> bool:
+    """``--observations`` names a preset (bow+colour) or an observation-matrix file."""
+    return bool(value) and (str(value).lower().endswith(MATRIX_SUFFIXES) or Path(value).is_file())
+
+
+def load_tree(path):
+    from ..chow_liu import ChowLiuTree
+
+    name = str(path).lower().removesuffix(".gz")
+    if name.endswith((".yml", ".yaml", ".xml", ".json")):
+        from ..openfabmap_io import read_chow_liu_tree
+
+        return read_chow_liu_tree(path)
+    return ChowLiuTree.load(path)
+
+
+def save_tree(tree, path) -> Path:
+    name = str(path).lower().removesuffix(".gz")
+    if name.endswith((".yml", ".yaml", ".xml", ".json")):
+        from ..openfabmap_io import write_chow_liu_tree
+
+        return write_chow_liu_tree(path, tree)
+    return tree.save(path)
+
+
+# ---------------------------------------------------------------------------- commands
