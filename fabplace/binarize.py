@@ -300,9 +300,11 @@ class DescriptorBinarizer(TransformerBase):
         -------
         ndarray of uint8, shape (n, n_bits_)
             ``quantile_onehot``: exactly one 1 per kept dimension. One-bit modes:
-            ``x > threshold`` per kept dimension.
+            ``x > threshold`` per kept dimension. A pandas or polars DataFrame of these
+            bits instead when :meth:`set_output` asked for one.
         """
         self._check_fitted()
+        source = X  # a pandas input lends its index to a pandas output
         X = _as_float_matrix(X)
         if X.shape[1] != self.n_features_in_:
             raise ValueError(f"DescriptorBinarizer was fitted on {self.n_features_in_} "
@@ -310,7 +312,7 @@ class DescriptorBinarizer(TransformerBase):
         n = X.shape[0]
         out = np.zeros((n, self.n_bits_), dtype=np.uint8)
         if n == 0 or self.n_bits_ == 0:
-            return out
+            return self._wrap_output(out, source)
         Xk = X[:, self.kept_dims_]
         if self.mode == "quantile_onehot":
             rows = np.arange(n)
@@ -320,7 +322,7 @@ class DescriptorBinarizer(TransformerBase):
         else:
             thr = np.array([e[0] for e in self.edges_])
             out[:] = Xk > thr
-        return out
+        return self._wrap_output(out, source)
 
     def fit_transform(self, X, y=None) -> np.ndarray:
         """``fit(X).transform(X)``; returns uint8 of shape (n_train, n_bits_)."""

@@ -16,6 +16,7 @@ import cv2
 import numpy as np
 
 from .features import Features
+from .validation import check_int
 
 logger = logging.getLogger(__name__)
 
@@ -52,19 +53,15 @@ def _rejected(n_matches: int) -> GeometricCheck:
 
 def _check_params(ratio, min_inliers, ransac_threshold, confidence, max_iters, random_state):
     def real(name, v):
+        # unlike check_float, a NaN or infinite value is a TypeError here (kept for callers)
         if isinstance(v, bool) or not isinstance(v, numbers.Real) or not np.isfinite(v):
             raise TypeError(f"{name} must be a finite number; got {v!r}")
         return float(v)
 
-    def integer(name, v):
-        if isinstance(v, bool) or not isinstance(v, numbers.Integral):
-            raise TypeError(f"{name} must be an integer; got {v!r}")
-        return int(v)
-
     ratio = real("ratio", ratio)
     if not 0.0 < ratio <= 1.0:
         raise ValueError(f"ratio must be in (0, 1]; got {ratio}")
-    min_inliers = integer("min_inliers", min_inliers)
+    min_inliers = check_int("min_inliers", min_inliers)  # own range message below
     if min_inliers < 0:
         raise ValueError(f"min_inliers must be >= 0; got {min_inliers}")
     ransac_threshold = real("ransac_threshold", ransac_threshold)
@@ -73,10 +70,10 @@ def _check_params(ratio, min_inliers, ransac_threshold, confidence, max_iters, r
     confidence = real("confidence", confidence)
     if not 0.0 < confidence < 1.0:
         raise ValueError(f"confidence must be in (0, 1); got {confidence}")
-    max_iters = integer("max_iters", max_iters)
+    max_iters = check_int("max_iters", max_iters)
     if max_iters < 1:
         raise ValueError(f"max_iters must be >= 1; got {max_iters}")
-    random_state = integer("random_state", random_state)
+    random_state = check_int("random_state", random_state)
     return ratio, min_inliers, ransac_threshold, confidence, max_iters, random_state
 
 

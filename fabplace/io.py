@@ -148,6 +148,41 @@ def publish_temp_file(tmp: str | os.PathLike, path: str | os.PathLike) -> None:
 
 
 @contextlib.contextmanager
+def atomic_temp_file(path: str | os.PathLike, suffix: str = ""):
+    """The temporary file of an atomic save: published onto ``path`` on success, else removed.
+
+    The caller writes the file (and syncs it to disk) inside the ``with`` block; a clean exit
+    then gives it the usual permissions and renames it onto ``path``
+    (:func:`publish_temp_file`), while any exception (``KeyboardInterrupt`` included) deletes
+    it and leaves an existing ``path`` untouched.
+
+    Parameters
+    ----------
+    path : path-like
+        The save target; its folder is created if needed.
+    suffix : str
+        As in :func:`make_temp_file`.
+
+    Yields
+    ------
+    fd : int
+        Open descriptor of the new, empty file; the caller closes it.
+    name : str
+        Its path.
+    """
+    fd, tmp = make_temp_file(path, suffix=suffix)
+    try:
+        yield fd, tmp
+        publish_temp_file(tmp, path)
+    except BaseException:
+        try:
+            os.unlink(tmp)
+        except FileNotFoundError:
+            pass
+        raise
+
+
+@contextlib.contextmanager
 def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_kwargs):
     """Open a temporary file beside ``path``; on success it replaces ``path`` atomically.
 
@@ -165,20 +200,10 @@ def atomic_write(path: str | os.PathLike, mode: str = "wb", **open_kwargs):
     **open_kwargs
         Passed to :func:`os.fdopen` (e.g. ``encoding``, ``newline``).
     """
-    path = Path(path)
-    fd, tmp = make_temp_file(path)
-    try:
-        with os.fdopen(fd, mode, **open_kwargs) as fh:
-            yield fh
-            fh.flush()
-            os.fsync(fh.fileno())
-        publish_temp_file(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
+    with atomic_temp_file(path) as (fd, _), os.fdopen(fd, mode, **open_kwargs) as fh:
+        yield fh
+        fh.flush()
+        os.fsync(fh.fileno())
 
 
 def atomic_write_text(path: str | os.PathLike, text: str, *, encoding: str = "utf-8") -> Path:
@@ -549,30 +574,31 @@ class HeaderParams:
             raise FormatError(f"{self.path}: header lacks parameter {self._label(key)!r}")
         return default
 
-    def integer(self, key, *, low=None, high=None, default=_REQUIRED, none_ok=False):
-        """An integer (not a bool, not a float) in [low, high]; None only if ``none_ok``."""
+    def _number(self, key, what, is_number, low, high, default, none_ok):
+        """The value of ``key`` if ``is_number(value)`` (never a bool) and it lies in
+        [low, high]; None only if ``none_ok``. ``what`` names the type in the message."""
         value = self._value(key, default)
         if value is None and none_ok:
             return None
-        expected = "an integer" + (f" >= {low}" if low is not None else "") \
-            + (f" and <= {high}" if high is not None else "")
-        if isinstance(value, bool) or not isinstance(value, numbers.Integral) \
+        if isinstance(value, bool) or not is_number(value) \
                 or (low is not None and value < low) or (high is not None and value > high):
+            expected = what + (f" >= {low}" if low is not None else "") \
+                + (f" and <= {high}" if high is not None else "")
             raise self._bad(key, value, expected)
-        return int(value)
+        return value
+
+    def integer(self, key, *, low=None, high=None, default=_REQUIRED, none_ok=False):
+        """An integer (not a bool, not a float) in [low, high]; None only if ``none_ok``."""
+        value = self._number(key, "an integer", lambda v: isinstance(v, numbers.Integral),
+                             low, high, default, none_ok)
+        return None if value is None else int(value)
 
     def real(self, key, *, low=None, high=None, default=_REQUIRED, none_ok=False):
         """A finite number (int or float, not a bool) in [low, high]."""
-        value = self._value(key, default)
-        if value is None and none_ok:
-            return None
-        expected = "a finite number" + (f" >= {low}" if low is not None else "") \
-            + (f" and <= {high}" if high is not None else "")
-        if isinstance(value, bool) or not isinstance(value, numbers.Real) \
-                or not math.isfinite(value) or (low is not None and value < low) \
-                or (high is not None and value > high):
-            raise self._bad(key, value, expected)
-        return float(value)
+        value = self._number(key, "a finite number",
+                             lambda v: isinstance(v, numbers.Real) and math.isfinite(v),
+                             low, high, default, none_ok)
+        return None if value is None else float(value)
 
     def choice(self, key, choices, *, default=_REQUIRED):
         """One of ``choices`` (compared by type and value: True is not 1)."""

@@ -33,7 +33,7 @@ import numpy as np
 
 from .chow_liu import ChowLiuTree
 from .exceptions import FormatError
-from .io import make_temp_file, publish_temp_file
+from .io import atomic_temp_file
 from .vocabulary import Vocabulary
 
 logger = logging.getLogger(__name__)
@@ -78,11 +78,10 @@ def _write_matrix(path, node: str, mat: np.ndarray) -> Path:
     cv2 = _cv2()
     path = Path(path)
     suffix = _storage_suffix(path)
-    # same naming as fabplace.io.atomic_write (writer pid inside), so a writer killed
+    # the temporary file of fabplace.io.atomic_write (writer pid inside), so a writer killed
     # mid-save leaves a file the next save recognises as stale and removes
-    fd, tmp = make_temp_file(path, suffix=suffix)
-    os.close(fd)
-    try:
+    with atomic_temp_file(path, suffix=suffix) as (fd, tmp):
+        os.close(fd)  # OpenCV opens the file by name
         fs = cv2.FileStorage(tmp, cv2.FILE_STORAGE_WRITE)
         if not fs.isOpened():
             raise OSError(f"{path}: OpenCV could not open a temporary file {tmp} for writing")
@@ -92,13 +91,6 @@ def _write_matrix(path, node: str, mat: np.ndarray) -> Path:
             fs.release()
         with open(tmp, "rb+") as fh:  # flush to disk before the rename makes it visible
             os.fsync(fh.fileno())
-        publish_temp_file(tmp, path)
-    except BaseException:
-        try:
-            os.unlink(tmp)
-        except FileNotFoundError:
-            pass
-        raise
     logger.debug("wrote node %r %s %s to %s", node, mat.shape, mat.dtype, path)
     return path
 

@@ -7,14 +7,16 @@ goes straight into a file header and ``type(obj)(**params)`` rebuilds the object
 
 The global descriptors (:class:`fabplace.descriptors.base.DescriptorBase`) and the local
 feature extractors (:class:`fabplace.features.OpenCVExtractor`) use it. The fitted
-estimators (vocabulary, tree, binariser, clustering) keep scikit-learn's ``BaseEstimator``,
-whose ``get_params`` returns the values as they are.
+estimators (vocabulary, tree, binariser) use :class:`fabplace.estimator.EstimatorBase`
+instead, scikit-learn's contract, whose ``get_params`` returns the values as they are (the
+clustering classes keep scikit-learn's ``BaseEstimator``); both read the constructor
+signature with :func:`fabplace.estimator.init_param_names`.
 """
 from __future__ import annotations
 
-import inspect
 from typing import Any
 
+from .estimator import init_param_names
 from .validation import to_jsonable
 
 __all__ = ["ParamsMixin"]
@@ -38,8 +40,7 @@ class ParamsMixin:
 
     @classmethod
     def _param_names(cls) -> list[str]:
-        sig = inspect.signature(cls.__init__)
-        return [p for p in sig.parameters if p != "self"]
+        return init_param_names(cls)  # signature order, so a repr reads like the call
 
     def get_params(self, deep: bool = True) -> dict[str, Any]:
         """Constructor parameters as a JSON-serialisable dict.

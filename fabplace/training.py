@@ -86,12 +86,7 @@ def train_models(
     -------
     Models
     """
-    from .presets import make_groups, parse_observations
-
-    if len(images) < 2:
-        raise ValueError(f"need at least 2 training images, got {len(images)}")
-    use_words, names = parse_observations(observations)
-    images = [read_image(img) if not isinstance(img, np.ndarray) else img for img in images]
+    use_words, names, images = _training_inputs(images, observations)
     ext = vocab = None
     feats = [None] * len(images)
     if use_words:
@@ -101,8 +96,7 @@ def train_models(
         n_desc = sum(len(d) for d in descriptors)
         logger.info("training vocabulary: %d words from %d descriptors of %d images", n_words, n_desc, len(images))
         vocab = Vocabulary(n_words, max_descriptors=max_descriptors, random_state=random_state).fit(descriptors)
-    encoder = ObservationEncoder(ext, vocab, make_groups(names, binarization=binarization, n_bins=n_bins))
-    encoder.fit_groups(images, progress=progress)
+    encoder = _fit_encoder(ext, vocab, names, binarization, n_bins, images, progress)
     return _fit_tree(encoder, images, feats, smoothing_eps, f"trained on {len(images)} images ({observations})")
 
 
@@ -131,18 +125,12 @@ def extend_models(
     -------
     Models
     """
-    from .presets import make_groups, parse_observations
-
-    if len(images) < 2:
-        raise ValueError(f"need at least 2 training images, got {len(images)}")
-    use_words, names = parse_observations(observations)
-    images = [read_image(img) if not isinstance(img, np.ndarray) else img for img in images]
+    use_words, names, images = _training_inputs(images, observations)
     ext = models.encoder.extractor if use_words else None
     vocab = models.encoder.vocabulary if use_words else None
     if use_words and ext is None:
         raise ValueError(f"{models.source} has no visual words to reuse for {observations!r}")
-    encoder = ObservationEncoder(ext, vocab, make_groups(names, binarization=binarization, n_bins=n_bins))
-    encoder.fit_groups(images, progress=progress)
+    encoder = _fit_encoder(ext, vocab, names, binarization, n_bins, images, progress)
     feats = [ext.extract(img) for img in images] if use_words else [None] * len(images)
     return _fit_tree(encoder, images, feats, smoothing_eps,
                      f"{models.source} words + {observations} groups/tree trained on {len(images)} images")
@@ -181,6 +169,36 @@ def adapt_models(models: "Models", map_images: Sequence, *, progress: bool = Fal
         "refitted": ["binarizers", "chow_liu_tree"], "base_models": models.source,
     }
     return adapted
+
+
+def _training_inputs(images, observations: str) -> tuple[bool, list, list]:
+    """Check the image count, parse the observation preset and read the images.
+
+    Returns
+    -------
+    use_words : bool
+        Whether the preset has visual words.
+    names : list of str
+        Its global-descriptor groups.
+    images : list of ndarray
+        The images, read from their paths (arrays are passed through).
+    """
+    from .presets import parse_observations
+
+    if len(images) < 2:
+        raise ValueError(f"need at least 2 training images, got {len(images)}")
+    use_words, names = parse_observations(observations)
+    images = [read_image(img) if not isinstance(img, np.ndarray) else img for img in images]
+    return use_words, names, images
+
+
+def _fit_encoder(ext, vocab, names, binarization, n_bins, images, progress) -> ObservationEncoder:
+    """An encoder over ``ext`` / ``vocab`` whose descriptor groups are fitted on ``images``."""
+    from .presets import make_groups
+
+    encoder = ObservationEncoder(ext, vocab, make_groups(names, binarization=binarization, n_bins=n_bins))
+    encoder.fit_groups(images, progress=progress)
+    return encoder
 
 
 def _fit_tree(encoder, images, feats, smoothing_eps, source) -> "Models":

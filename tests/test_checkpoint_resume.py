@@ -223,14 +223,21 @@ def _crash_at(monkeypatch, frame):
     monkeypatch.setattr(LoopClosureDetector, "process", process)
 
 
+def _crashed_run(monkeypatch, frame, argv):
+    """``fabplace run ARGV`` killed on ``frame``; the detector is unpatched afterwards."""
+    from fabplace.cli import main
+
+    _crash_at(monkeypatch, frame)
+    with pytest.raises(_Crash):
+        main(["run", *argv])
+    monkeypatch.undo()
+
+
 def test_crash_then_resume_gives_the_uninterrupted_outputs(images, reference, tmp_path, monkeypatch):
     from fabplace.cli import main
 
     out = tmp_path / "run"
-    _crash_at(monkeypatch, 13)
-    with pytest.raises(_Crash):
-        main(["run", str(images), "--out", str(out), "--checkpoint-every", "4", *RUN_ARGS])
-    monkeypatch.undo()
+    _crashed_run(monkeypatch, 13, [str(images), "--out", str(out), "--checkpoint-every", "4", *RUN_ARGS])
     assert (out / "checkpoint.npz").is_file() and not (out / "detections.csv").exists()
     # a fresh start over an unfinished run is refused rather than silently discarding it
     with pytest.raises(SystemExit, match="unfinished run.*--resume"):
@@ -243,10 +250,7 @@ def test_resume_refuses_another_run(images, tmp_path, monkeypatch, capsys):
     from fabplace.cli import main
 
     out = tmp_path / "run"
-    _crash_at(monkeypatch, 9)
-    with pytest.raises(_Crash):
-        main(["run", str(images), "--out", str(out), "--checkpoint-every", "3", *RUN_ARGS])
-    monkeypatch.undo()
+    _crashed_run(monkeypatch, 9, [str(images), "--out", str(out), "--checkpoint-every", "3", *RUN_ARGS])
     fewer = tmp_path / "fewer"
     fewer.mkdir()
     for p in sorted(images.glob("*.png"))[:-1]:
@@ -313,10 +317,7 @@ def test_resume_keeps_the_reasons_of_skipped_frames(images, tmp_path, monkeypatc
     text = (ref / "detections.csv").read_text()
     assert "skipped" in text and "_x.png" in text
     out = tmp_path / "run"
-    _crash_at(monkeypatch, 10)
-    with pytest.raises(_Crash):
-        main(["run", str(bad), "--out", str(out), *args])
-    monkeypatch.undo()
+    _crashed_run(monkeypatch, 10, [str(bad), "--out", str(out), *args])
     assert main(["run", str(bad), "--out", str(out), "--resume", *args]) == 0
     _same_outputs(out, ref)
 

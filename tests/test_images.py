@@ -16,6 +16,13 @@ def _rgb(h=12, w=17, seed=0):
     return np.random.default_rng(seed).integers(0, 256, (h, w, 3), dtype=np.uint8)
 
 
+def _png_read_back(tmp_path, pixels):
+    """Write ``pixels`` (OpenCV's channel order) as a PNG; what :func:`read_image` returns."""
+    path = tmp_path / "img.png"
+    assert cv2.imwrite(str(path), pixels)
+    return read_image(path)
+
+
 # ----------------------------------------------------------------------------- read_image
 def test_read_missing_file_names_it(tmp_path):
     path = tmp_path / "nope.png"
@@ -69,18 +76,14 @@ def test_read_png_header_with_zero_width(tmp_path):
 
 def test_read_colour_is_rgb(tmp_path):
     rgb = _rgb()
-    path = tmp_path / "c.png"
-    assert cv2.imwrite(str(path), rgb[:, :, ::-1])  # OpenCV writes BGR
-    out = read_image(path)
+    out = _png_read_back(tmp_path, rgb[:, :, ::-1])  # OpenCV writes BGR
     assert out.dtype == np.uint8 and out.shape == rgb.shape
     np.testing.assert_array_equal(out, rgb)
 
 
 def test_read_grey_stays_2d(tmp_path):
     grey = _rgb()[:, :, 0]
-    path = tmp_path / "g.png"
-    assert cv2.imwrite(str(path), grey)
-    out = read_image(path)
+    out = _png_read_back(tmp_path, grey)
     assert out.shape == grey.shape
     np.testing.assert_array_equal(out, grey)
 
@@ -89,18 +92,14 @@ def test_read_rgba_drops_alpha(tmp_path):
     rgb = _rgb()
     alpha = np.full(rgb.shape[:2] + (1,), 7, np.uint8)
     bgra = np.concatenate([rgb[:, :, ::-1], alpha], axis=2)
-    path = tmp_path / "a.png"
-    assert cv2.imwrite(str(path), bgra)
-    out = read_image(path)
+    out = _png_read_back(tmp_path, bgra)
     assert out.shape == rgb.shape
     np.testing.assert_array_equal(out, rgb)
 
 
 def test_read_16bit_scaled(tmp_path):
     grey16 = (np.arange(12 * 10, dtype=np.uint16).reshape(12, 10) * 257)  # k*257 -> k
-    path = tmp_path / "d.png"
-    assert cv2.imwrite(str(path), grey16)
-    out = read_image(path)
+    out = _png_read_back(tmp_path, grey16)
     assert out.dtype == np.uint8
     np.testing.assert_array_equal(out, (grey16 // 257).astype(np.uint8))
 

@@ -226,10 +226,17 @@ def test_import_fabmap_loads_no_plotting_or_image_library():
     assert not {"matplotlib", "cv2", "networkx"} & set(_heavy_after("import fabplace.fabmap"))
 
 
-@pytest.mark.xfail(strict=True, reason="ChowLiuTree (chow_liu.py, imported by fabmap) subclasses "
-                   "sklearn.base.BaseEstimator; importing sklearn.base costs ~1.2 s")
 def test_import_fabmap_loads_no_sklearn():
-    assert "sklearn" not in _heavy_after("import fabplace.fabmap")
+    # the estimators' base is fabplace.estimator, not sklearn.base (1-5 s to import here)
+    loaded = _heavy_after("import fabplace.fabmap")
+    assert "numba" in loaded  # the statement really imported the map module
+    assert "sklearn" not in loaded
+
+
+def test_loading_the_shipped_models_loads_no_sklearn():
+    loaded = _heavy_after("from fabplace.training import load_models; "
+                          "assert load_models().tree.n_words_ > 0")
+    assert "numba" in loaded and "sklearn" not in loaded
 
 
 @pytest.fixture(scope="module")
@@ -271,3 +278,18 @@ def test_query_loads_no_plotting_library(demo_map):
                           f"{str(image)!r}])")
     assert "cv2" in loaded and "numba" in loaded  # the statement really ran the query
     assert "matplotlib" not in loaded and "networkx" not in loaded
+
+
+def test_query_loads_no_sklearn_and_no_clustering(demo_map):
+    """scikit-learn stays in the functions that fit (k-means, spectral clustering): a query
+    loads neither it nor fabplace.clustering, whose classes still subclass BaseEstimator."""
+    map_path, image = demo_map
+    code = ("import contextlib, io, json, sys\n"
+            "from fabplace.cli import main\n"
+            "with contextlib.redirect_stdout(io.StringIO()) as out:\n"
+            f"    main(['query', '--map', {str(map_path)!r}, {str(image)!r}])\n"
+            "print(json.dumps({'best': json.loads(out.getvalue())['best'], 'modules': "
+            "[m for m in sys.modules if m.split('.')[0] == 'sklearn' or m.startswith('fabplace.clustering')]}))\n")
+    done = json.loads(_python(code, _env()).stdout.strip().splitlines()[-1])
+    assert done["best"]  # the query answered
+    assert done["modules"] == []

@@ -64,14 +64,22 @@ def training_images(paths, frames: str | None, flag: str = "--frames") -> list[P
 def output_dir(path, flag: str = "--out") -> Path:
     """Create the output folder ``path`` now, before any work, or stop with a one-line reason."""
     out = Path(path)
-    if out.exists() and not out.is_dir():
-        raise SystemExit(f"fabplace: {flag} {out} exists and is not a folder")
-    try:
-        out.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise SystemExit(f"fabplace: {flag} {out}: cannot create the output folder ({exc.strerror or exc})") from None
-    probe_writable(out, f"fabplace: {flag} {out}: the output folder is not writable")
+    where = f"fabplace: {flag} {out}"
+    _writable_folder(out, not_folder=f"{where} exists and is not a folder",
+                     cannot_create=f"{where}: cannot create the output folder",
+                     not_writable=f"{where}: the output folder is not writable")
     return out
+
+
+def _writable_folder(folder: Path, *, not_folder: str, cannot_create: str, not_writable: str) -> None:
+    """Create ``folder`` (and its parents) and write a probe file in it, or stop with the message."""
+    if folder.exists() and not folder.is_dir():
+        raise SystemExit(not_folder)
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SystemExit(f"{cannot_create} ({exc.strerror or exc})") from None
+    probe_writable(folder, not_writable)
 
 
 def probe_writable(folder: Path, message: str) -> None:
@@ -90,18 +98,13 @@ def output_file(path, flag: str = "--out") -> Path:
     out = Path(path)
     if out.is_dir():
         raise SystemExit(f"fabplace: {flag} {out} is a folder; give a file name")
-    parent = out.parent
-    if parent.exists() and not parent.is_dir():
-        raise SystemExit(f"fabplace: {flag} {out}: {parent} is not a folder")
-    try:
-        parent.mkdir(parents=True, exist_ok=True)
-    except OSError as exc:
-        raise SystemExit(f"fabplace: {flag} {out}: cannot create {parent} ({exc.strerror or exc})") from None
-    probe_writable(parent, f"fabplace: {flag} {out}: cannot write in {parent}")
+    parent, where = out.parent, f"fabplace: {flag} {out}"
+    _writable_folder(parent, not_folder=f"{where}: {parent} is not a folder",
+                     cannot_create=f"{where}: cannot create {parent}", not_writable=f"{where}: cannot write in {parent}")
     return out
 
 
-#: Output paths of each command, checked before the work starts: (attribute, flag, is_folder).
+#: File endings of observation-matrix files (``--observations FILE``).
 MATRIX_SUFFIXES = (".npy", ".npz", ".yml", ".yaml", ".xml", ".json", ".gz")
 
 

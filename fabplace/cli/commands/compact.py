@@ -12,7 +12,7 @@ logger = logging.getLogger("fabplace.cli")
 
 NAME = "compact"
 #: Output paths checked before the work starts: (attribute, flag, is_folder).
-OUTPUTS = [('out', '--out', True)]
+OUTPUTS = [("out", "--out", True)]
 
 
 def add_parser(sub) -> None:

@@ -11,7 +11,7 @@ logger = logging.getLogger("fabplace.cli")
 
 NAME = "demo"
 #: Output paths checked before the work starts: (attribute, flag, is_folder).
-OUTPUTS = [('out', '--out', True)]
+OUTPUTS = [("out", "--out", True)]
 
 
 def add_parser(sub) -> None:

@@ -13,7 +13,7 @@ logger = logging.getLogger("fabplace.cli")
 
 NAME = "features"
 #: Output paths checked before the work starts: (attribute, flag, is_folder).
-OUTPUTS = [('out', '--out', False)]
+OUTPUTS = [("out", "--out", False)]
 
 
 def add_parser(sub) -> None:

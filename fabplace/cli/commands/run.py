@@ -22,7 +22,7 @@ logger = logging.getLogger("fabplace.cli")
 
 NAME = "run"
 #: Output paths checked before the work starts: (attribute, flag, is_folder).
-OUTPUTS = [('out', '--out', True)]
+OUTPUTS = [("out", "--out", True)]
 
 
 def add_parser(sub) -> None:

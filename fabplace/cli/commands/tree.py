@@ -11,7 +11,7 @@ logger = logging.getLogger("fabplace.cli")
 
 NAME = "tree"
 #: Output paths checked before the work starts: (attribute, flag, is_folder).
-OUTPUTS = [('out', '--out', False), ('observations_out', '--observations-out', False)]
+OUTPUTS = [("out", "--out", False), ("observations_out", "--observations-out", False)]
 
 
 def add_parser(sub) -> None:

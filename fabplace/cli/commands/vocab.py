@@ -12,7 +12,7 @@ logger = logging.getLogger("fabplace.cli")
 
 NAME = "vocab"
 #: Output paths checked before the work starts: (attribute, flag, is_folder).
-OUTPUTS = [('out', '--out', False)]
+OUTPUTS = [("out", "--out", False)]
 
 
 def add_parser(sub) -> None:
