@@ -1,6 +1,7 @@
 """Start-up time of fabplace processes: imports, ``--help``, first and second ``fabplace query``.
 
     python benchmarks/bench_startup.py [--json benchmarks/results/startup.json] [--repeats 5]
+                                       [--compare OLD.json]
 
 About 2 minutes on 2 idle cores (one ``fabplace run`` over the 48 demo images to build the
 map, then ~10 short processes per repeat). Every measurement is a fresh Python process, as a
@@ -24,7 +25,8 @@ The map is built once from ``fabplace/data/demo`` with the shipped models:
 output of every query must be byte-identical to the first one (cached kernels give the same
 numbers); the script stops if not. ``heavy_modules`` lists which heavy libraries each command
 imports (``sys.modules`` after running it in-process), with ``-X importtime``'s cumulative
-import time of each, from one extra run.
+import time of each, from one extra run. ``--compare OLD.json`` (an earlier ``--json`` output)
+prints each median next to the earlier one and stores the earlier figures as ``previous``.
 """
 from __future__ import annotations
 
@@ -90,6 +92,16 @@ def heavy_modules(statement: str, env) -> dict:
     return {m: cumulative.get(m) for m in loaded}
 
 
+def previous_medians(path) -> dict:
+    """The medians (``wall_s``, ``cpu_s``: ``{command: s}``), heavy modules and load of an
+    earlier ``--json`` output."""
+    with open(path) as fh:
+        old = json.load(fh)
+    return {"wall_s": {r["command"]: r["wall_s"] for r in old["rows"]},
+            "cpu_s": {r["command"]: r["cpu_s"] for r in old["rows"]},
+            "heavy_modules": old.get("heavy_modules"), "loadavg_before": old["meta"].get("loadavg_before")}
+
+
 def cli(argv) -> str:
     """The statement that runs ``fabplace ARGV`` in-process."""
     return f"__import__('fabplace.cli').cli.main({list(argv)!r})"
@@ -99,7 +111,10 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json")
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--compare", metavar="OLD_JSON", help="an earlier --json output to compare with")
     args = ap.parse_args()
+    # read now: OLD_JSON may be the file --json is about to overwrite
+    args.previous = previous_medians(args.compare) if args.compare else None
     with tempfile.TemporaryDirectory(prefix="fabplace_bench_startup_") as tmp:
         run(args, Path(tmp))
 
@@ -150,7 +165,11 @@ def run(args, work: Path) -> None:
     for name, t in times.items():
         rows.append({"command": name, "wall_s": statistics.median(t["wall"]), "cpu_s": statistics.median(t["cpu"]),
                      "wall_s_all": [round(x, 3) for x in t["wall"]]})
-        print(f"{name:15s} wall {rows[-1]['wall_s']:6.2f} s   cpu {rows[-1]['cpu_s']:6.2f} s", flush=True)
+        line = f"{name:15s} wall {rows[-1]['wall_s']:6.2f} s   cpu {rows[-1]['cpu_s']:6.2f} s"
+        if args.previous and name in args.previous["wall_s"]:
+            line += (f"   (before: wall {args.previous['wall_s'][name]:6.2f} s, "
+                     f"cpu {args.previous['cpu_s'][name]:6.2f} s)")
+        print(line, flush=True)
     for name, mods in heavy.items():
         print(f"heavy modules, {name}: {mods}")
     second = next(r for r in rows if r["command"] == "query_second")["wall_s"]
@@ -168,8 +187,10 @@ def run(args, work: Path) -> None:
                 "query_image": QUERY_IMAGE, "numba_cache_files": n_cache_files,
                 "answers_identical": True}
         with open(args.json, "w") as fh:
-            json.dump({"meta": meta, "rows": rows, "heavy_modules": heavy, "target_second_query_s": 2.0},
-                      fh, indent=1)
+            out = {"meta": meta, "rows": rows, "heavy_modules": heavy, "target_second_query_s": 2.0}
+            if args.previous:
+                out["previous"] = args.previous
+            json.dump(out, fh, indent=1)
 
 
 if __name__ == "__main__":

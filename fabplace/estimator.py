@@ -169,10 +169,11 @@ class TransformerBase(EstimatorBase):
     """:class:`EstimatorBase` for transformers: ``fit`` and ``transform`` take the same X.
 
     Adds what ``sklearn.base.TransformerMixin`` adds: the transformer tags, a default
-    :meth:`fit_transform`, and :meth:`set_output`. A subclass with
-    ``get_feature_names_out`` passes each ``transform`` result through
-    :meth:`_wrap_output`, which returns it unchanged unless a pandas or polars container
-    was asked for.
+    :meth:`fit_transform`, and :meth:`set_output`. For ``set_output`` to take effect, a
+    subclass defines ``get_feature_names_out`` and returns ``self._wrap_output(out, X)``
+    from ``transform`` (as :class:`~fabplace.binarize.DescriptorBinarizer` does); that
+    returns ``out`` itself unless a pandas or polars container was asked for.
+    scikit-learn wraps ``transform`` automatically; this is explicit instead.
     """
 
     def __sklearn_tags__(self):

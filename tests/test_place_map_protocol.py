@@ -39,13 +39,14 @@ def build(variant, tree, M, T=None, **kw):
 
 # ------------------------------------------------------------------------ the registry
 def test_registry_is_the_one_list_of_variants():
-    from fabplace import cli
+    from fabplace import choices
     from fabplace.config import SCHEMA
     from fabplace.evaluation import protocol
 
     assert VARIANTS == ("fabmap1", "fabmap2", "lut", "fbo")
-    assert cli.VARIANTS is VARIANTS and protocol.VARIANTS is VARIANTS
-    assert tuple(SCHEMA["fabmap"]["variant"].choices) == VARIANTS  # the config's own copy
+    assert protocol.VARIANTS is VARIANTS
+    # the names' one declaration (Base), which the configuration and the CLI offer
+    assert choices.VARIANTS == VARIANTS and SCHEMA["fabmap"]["variant"].choices is choices.VARIANTS
     names = {v: map_class(v).__name__ for v in VARIANTS}
     assert names == {"fabmap1": "FabMap", "fabmap2": "FabMap2", "lut": "FabMapLUT",
                      "fbo": "FabMapFBO"}

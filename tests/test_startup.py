@@ -288,8 +288,9 @@ def test_query_loads_no_sklearn_and_no_clustering(demo_map):
             "from fabplace.cli import main\n"
             "with contextlib.redirect_stdout(io.StringIO()) as out:\n"
             f"    main(['query', '--map', {str(map_path)!r}, {str(image)!r}])\n"
-            "print(json.dumps({'best': json.loads(out.getvalue())['best'], 'modules': "
-            "[m for m in sys.modules if m.split('.')[0] == 'sklearn' or m.startswith('fabplace.clustering')]}))\n")
+            "mods = [m for m in sys.modules\n"
+            "        if m.split('.')[0] == 'sklearn' or m.startswith('fabplace.clustering')]\n"
+            "print(json.dumps({'best': json.loads(out.getvalue())['best'], 'modules': mods}))\n")
     done = json.loads(_python(code, _env()).stdout.strip().splitlines()[-1])
     assert done["best"]  # the query answered
     assert done["modules"] == []
