@@ -24,6 +24,7 @@ LAYERS = {
     "compact": ["clustering", "compact", "hierarchical"],
     "online": ["loop_closure", "geometry", "sequence", "fusion", "verification_store"],
     "evaluation": ["evaluation"],
+    "service": ["service"],  # Face-level: above Evaluation and Online, beside the command line
     "face": ["cli", "__main__"],
 }
 # (importing layer, imported layer) pairs the architecture forbids
@@ -33,6 +34,8 @@ FORBIDDEN = [
     ("maps", "observe"), ("tree", "maps"), ("observe", "maps"), ("maps", "online"),
     ("online", "evaluation"), ("compact", "evaluation"), ("data", "evaluation"),
     *[(layer, "face") for layer in LAYERS if layer != "face"],
+    # the service may import every layer but the command line; nothing in the library imports it
+    *[(layer, "service") for layer in LAYERS if layer not in ("service", "face")],
 ]
 
 
