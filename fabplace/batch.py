@@ -148,10 +148,11 @@ def compare_sequence(fabmap, Z, *, window: int = 0, progress: bool = False) -> B
         # rows older than the window join the map before query i is compared
         j = i - 1 - window
         t0 = time.perf_counter()
+        # Z was checked once above: the per-frame calls skip the map's input checks
         if j >= 0:
-            fabmap.add(Z[j:j + 1], frame_ids=[j])
+            fabmap.add_trusted(Z[j], frame_id=j)
         t1 = time.perf_counter()
-        row = fabmap.compare(Z[i:i + 1])[0]
+        row = fabmap.compare_trusted(Z[i])
         p = posterior(row, smoothing=fabmap.smoothing)
         t2 = time.perf_counter()
         k = row.size
@@ -185,7 +186,7 @@ def compare_to_map(fabmap, Z, *, progress: bool = False) -> BatchResult:
     t_cmp = np.zeros(n)
     for i in progress_bar(range(n), enabled=progress, desc="comparing"):
         t0 = time.perf_counter()
-        ll[i] = fabmap.compare(Z[i:i + 1])[0]
+        ll[i] = fabmap.compare_trusted(Z[i])
         post[i] = posterior(ll[i], smoothing=fabmap.smoothing)
         t_cmp[i] = time.perf_counter() - t0
     return BatchResult(ll, post, t_cmp, np.zeros(n), np.full(n, m, dtype=np.int64))

@@ -13,6 +13,7 @@ Results use openFABMAP's layout: column 0 = new place, column j + 1 = place j.
 from __future__ import annotations
 
 import logging
+import math
 import numbers
 import os
 import threading
@@ -22,7 +23,13 @@ from scipy.special import logsumexp
 
 from ._kernels.inverted import (
     _accumulate_jit,
+    _append_place_jit,
+    _clear_marks_jit,
     _dense_scores_jit,
+    _gather_terms_jit,
+    _gather_untouched_shifted_jit,
+    _query_dense_jit,
+    _query_gather_jit,
     _query_terms_jit,
     _top_k_lse_jit,
     _top_untouched_jit,
@@ -30,6 +37,7 @@ from ._kernels.inverted import (
 from .exceptions import FormatError
 from .io import float_array
 from .place_map import PlaceMap, csr_arrays, saved_sample_indices, updated_models
+from .posterior import logsumexp_rows
 
 logger = logging.getLogger(__name__)
 
@@ -51,9 +59,17 @@ def _lse(x):
     if x.size == 0:
         return -np.inf
     m = x.max()
-    if not np.isfinite(m):
+    if not math.isfinite(m):
         return float(m)
     return float(m + np.log(np.exp(x - m).sum()))
+
+
+def _lse_from_shifted(m, shifted):
+    """:func:`_lse` of an array x given ``m = x.max()`` and ``shifted = x - m`` (a kernel's
+    exact first steps), as a float."""
+    if not math.isfinite(m):
+        return float(m)
+    return float(m + np.log(np.exp(shifted).sum()))
 
 
 def _grown(arr, need, fill=None):
@@ -116,6 +132,12 @@ class _InvertedIndex:
         self.touched = np.empty(0, dtype=np.int32)
         self.n_fallbacks = 0
         self.lock = threading.Lock()
+        # scratch of the one-observation path: a query has at most n_obs + V <= 2V pairs
+        self._qs = np.empty(2 * V + 1, dtype=np.int64)
+        self._ws = np.empty(2 * V + 1, dtype=np.float64)
+        self._words = np.empty(V, dtype=np.int64)
+        self._dbuf = np.empty(0, dtype=np.float64)
+        self._sbuf = np.empty(0, dtype=np.float64)
 
     # ------------------------------------------------------------------ storage
     @property
@@ -195,12 +217,52 @@ class _InvertedIndex:
         self.n += n
         if n:
             if self.s_all is not None:
-                self.s_all = float(np.logaddexp(self.s_all, logsumexp(dflt)))
+                self.s_all = float(np.logaddexp(self.s_all, logsumexp_rows(dflt)))
             self.valid[base: base + n] = 0
             self.in_recent[base: base + n] = 1
             self.recent.extend(range(base, base + n))
             self._maybe_rebuild()
         return ids
+
+    def add_one(self, zrow):
+        """Add one place with observation ``zrow`` (uint8 (V,), C-contiguous); returns its id.
+
+        The same postings (in the same order per word), defaults and normaliser bits as
+        ``add`` of that one row (a one-row logsumexp is the row's default itself), in one
+        kernel call: full segments move inside the pool's spare capacity, and the pool, the
+        forward index and the per-place arrays grow by doubling.
+        """
+        i = self.n
+        if i + 1 > self.defaults.shape[0]:
+            self._reserve_places(1)
+        if i + 2 > self.fwd_indptr.shape[0]:
+            self.fwd_indptr = _grown(self.fwd_indptr, i + 2)
+        used = int(self.fwd_indptr[i])
+        if used + self.V > self.fwd_indices.shape[0]:
+            self.fwd_indices = _grown(self.fwd_indices, used + self.V)
+        ok, dflt, pool_used, abandoned, nw = _append_place_jit(
+            zrow, i, self.start, self.cap, self.count, self.pool, self.pool_used, self.d1,
+            self.fwd_indices, used)
+        if ok:
+            self.pool_used = pool_used
+            if abandoned:
+                self.waste += abandoned
+                if self.waste > self.pool_used // 2:
+                    self._compact()
+        else:  # the pool is full: the general path grows it (rare: its capacity doubles)
+            words = self.fwd_indices[used: used + nw].astype(np.int64)
+            self._append_postings(words, np.full(nw, i, dtype=np.int32))
+        self.defaults[i] = dflt
+        self.fwd_indptr[i + 1] = used + nw
+        self.n = i + 1
+        if self.s_all is not None:
+            self.s_all = float(np.logaddexp(self.s_all, dflt))
+        self.valid[i] = 0
+        self.in_recent[i] = 1
+        self.recent.append(i)
+        if len(self.recent) > 1024 and len(self.recent) > self.n // 32:
+            self._maybe_rebuild()
+        return i
 
     def update(self, i, zrow):
         """OR the words of ``zrow`` into place i."""
@@ -231,11 +293,11 @@ class _InvertedIndex:
             self.valid[: self.n] = 1
             self.in_recent[: self.n] = 0
             self.recent = []
-            self.s_all = float(logsumexp(d)) if self.n else -np.inf
+            self.s_all = float(logsumexp_rows(d)) if self.n else -np.inf
 
     def log_sum_defaults(self):
         if self.s_all is None:
-            self.s_all = float(logsumexp(self.defaults[: self.n])) if self.n else -np.inf
+            self.s_all = float(logsumexp_rows(self.defaults[: self.n])) if self.n else -np.inf
         return self.s_all
 
     # ------------------------------------------------------------------ queries
@@ -305,29 +367,100 @@ class _InvertedIndex:
         return cid[sel], csc[sel]
 
     def _lse(self, ids, scores):
+        return self._lse_gathered(ids.size, self.defaults[ids], scores)
+
+    def _lse_gathered(self, n_t, touched_defaults, scores):
+        """logsumexp over all places from the touched places' defaults and scores (marks set)."""
         if self.n == 0:
             return -np.inf
         s_all = self.log_sum_defaults()
-        if ids.size == self.n:
+        if n_t == self.n:
             untouched = -np.inf
-        elif ids.size == 0:
+        elif n_t == 0:
             untouched = s_all
         else:
-            r = np.exp(_lse(self.defaults[ids]) - s_all)
+            r = np.exp(_lse(touched_defaults) - s_all)
             if r <= _CANCEL_RATIO:
                 untouched = s_all + np.log1p(-r)
             else:  # cancellation-prone: the touched places dominate the defaults
                 self.n_fallbacks += 1
                 untouched = _lse(self.defaults[: self.n][self.mark[: self.n] == 0])
-        if ids.size == 0:
+        if n_t == 0:
             return float(untouched)
         return float(np.logaddexp(_lse(scores), untouched))
 
     def dense(self, zrow):
-        ids, scores, _, _, _ = self.query(zrow)
-        out = self.defaults[: self.n].copy()
-        out[ids] = scores
+        out = np.empty(self.n, dtype=np.float64)
+        self.dense_into(zrow, out)
         return out
+
+    def dense_into(self, zrow, out):
+        """Scores of every place for one query (uint8 (V,), C-contiguous) into ``out[:n]``.
+
+        Bit for bit ``query``'s touched scores scattered into the defaults (its dense branch
+        where ``query`` takes it); returns the postings visited.
+        """
+        with self.lock:
+            if out.shape[0] < self.n:  # the kernels do not check bounds
+                raise RuntimeError("the map grew while it was being queried: add places and "
+                                   "query from one thread at a time")
+            if self.n >= _DENSE_MIN_PLACES:
+                qs, ws = self._qs, self._ws
+                m = _query_terms_jit(np.flatnonzero(zrow), zrow, self.kparent,
+                                     self.child_indptr, self.child_indices, self.d2, self.d3,
+                                     self.d4, qs, ws)
+                visited = int(self.count[qs[:m]].sum())
+                if visited >= self.n // 2:
+                    _dense_scores_jit(qs, ws, m, self.start, self.count, self.pool,
+                                      self.defaults, self.n, out)
+                    return visited
+            return int(_query_dense_jit(
+                zrow, self._words, self.kparent, self.child_indptr, self.child_indices,
+                self.d2, self.d3, self.d4, self._qs, self._ws, self.start, self.count,
+                self.pool, self.defaults, self.acc, self.mark, self.touched, self.n, out))
+
+    def log_normaliser_one(self, zrow):
+        """``query(zrow, norm=True)``'s logsumexp over all places (uint8 (V,), C-contiguous
+        query), with the same bits."""
+        if self.n >= _DENSE_MIN_PLACES:  # the dense branch of query decides per query
+            return self.query(zrow, norm=True)[4]
+        with self.lock:
+            if self._dbuf.shape[0] < self.n:
+                self._dbuf = np.empty(max(self.n, 2 * self._dbuf.shape[0]), dtype=np.float64)
+                self._sbuf = np.empty_like(self._dbuf)
+            n_t, md, ms = _query_gather_jit(
+                zrow, self._words, self.kparent, self.child_indptr, self.child_indices,
+                self.d2, self.d3, self.d4, self._qs, self._ws, self.start, self.count,
+                self.pool, self.defaults, self.acc, self.mark, self.touched, self._dbuf,
+                self._sbuf)
+            try:
+                return self._lse_shifted(n_t, md, ms)
+            finally:
+                _clear_marks_jit(self.mark, self.touched, n_t)
+
+    def _lse_shifted(self, n_t, md, ms):
+        """``_lse_gathered`` from buffers the kernel already shifted by their maxima ``md``
+        (touched defaults) and ``ms`` (touched scores): the same numpy steps on the same
+        values, so the same bits."""
+        if self.n == 0:
+            return -np.inf
+        s_all = self.log_sum_defaults()
+        if n_t == self.n:
+            untouched = -np.inf
+        elif n_t == 0:
+            untouched = s_all
+        else:
+            r = np.exp(_lse_from_shifted(md, self._dbuf[:n_t]) - s_all)
+            if r <= _CANCEL_RATIO:
+                untouched = s_all + np.log1p(-r)
+            else:  # cancellation-prone: the touched places dominate the defaults
+                self.n_fallbacks += 1
+                ubuf = np.empty(self.n - n_t, dtype=np.float64)
+                _, mu = _gather_untouched_shifted_jit(self.defaults, self.mark, self.n, ubuf)
+                untouched = _lse_from_shifted(mu, ubuf)
+        if n_t == 0:
+            return float(untouched)
+        return float(np.logaddexp(_lse_from_shifted(ms, self._sbuf[:n_t]), untouched))
 
 
 class FabMap2(PlaceMap):
@@ -380,6 +513,13 @@ class FabMap2(PlaceMap):
     buffers). ``save`` stores the places' binary models and frame ids as CSR (not the postings
     pool), the sampled training rows (CSR) if any, and the exact place defaults and normaliser
     state, so loaded scores are bit-identical even after :meth:`update_place`.
+
+    The online loop (compare one frame, then add it) runs on :meth:`compare_trusted` and
+    :meth:`add_trusted` (``compare`` / ``add`` of one row take them too after their check): a
+    few fused kernel calls per frame, no per-frame validation, and amortised index growth
+    (full posting segments move within the pool's spare capacity; the pool and the per-place
+    arrays double), with the same bits as the array code (``tests/test_fabmap2_fast_path.py``;
+    figures in ``benchmarks/results/fabmap2_online.json``).
     """
 
     variant = "fabmap2"
@@ -510,9 +650,66 @@ class FabMap2(PlaceMap):
             m = self.n_places if places is None else places.size
             out = np.empty((Z.shape[0], m))
         for k in range(Z.shape[0]):
-            row = self._index.dense(Z[k])
-            out[k] = row if places is None else row[places]
+            if places is None:  # straight into the output row
+                self._index.dense_into(Z[k], out[k])
+            else:
+                out[k] = self._index.dense(Z[k])[places]
         return out
+
+    def compare_trusted(self, z) -> np.ndarray:
+        """``compare`` of one observation that is known to be valid (not checked again).
+
+        Parameters
+        ----------
+        z : ndarray of uint8, shape (V,), C-contiguous
+            A row of what :meth:`check_observations` returned.
+
+        Returns
+        -------
+        ndarray of float64, shape (1 + n_places,)
+            Equal bit for bit to ``compare(z)[0]``.
+        """
+        ix = self._index
+        out = np.empty(1 + ix.n, dtype=np.float64)
+        out[0] = self._new_place_one(z)
+        ix.dense_into(z, out[1:])
+        return out
+
+    def _new_place_one(self, z):
+        """``_new_place`` of one checked observation (V,), with the same bits."""
+        if self.new_place is None:
+            return -np.inf
+        if self.new_place == "mean_field":
+            # the terms gathered by a kernel, summed by numpy as _terms sums them
+            terms = np.empty(self._n_words, dtype=np.float64)
+            _gather_terms_jit(self._Lmf_rel, z, self._kparent, terms)
+            return terms.sum()
+        ix = self._train_index
+        if ix is None:
+            return self._new_place(z[None, :])[0]  # raises the not-fitted error
+        return ix.log_normaliser_one(z) - np.log(ix.n)
+
+    def add_trusted(self, z, frame_id=None) -> int:
+        """``add`` of one observation that is known to be valid (not checked again).
+
+        Parameters
+        ----------
+        z : ndarray of uint8, shape (V,), C-contiguous
+            A row of what :meth:`check_observations` returned.
+        frame_id : int, optional
+            Default = running count of observations added.
+
+        Returns
+        -------
+        int
+            The new place's index; the map is as after ``add(z, frame_ids=[frame_id])``.
+        """
+        if self._index.n + 1 > np.iinfo(np.int32).max:
+            raise ValueError("FabMap2 holds at most 2**31 - 1 places (int32 postings)")
+        i = self._index.add_one(z)
+        self._frames.append([self._n_frames if frame_id is None else int(frame_id)])
+        self._n_frames += 1
+        return i
 
     def _mean_field_new_place(self, Z):
         return self._terms(Z, self._Lmf_rel)

@@ -46,14 +46,13 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-from scipy.special import logsumexp
 
 from .exceptions import FormatError
 from .features import Features
 from .geometry import GeometricCheck, verify_candidates
 from .io import load_npz, save_npz
 from .place_map import PlaceMap, place_match
-from .posterior import top_k
+from .posterior import logsumexp_rows, top_k
 from .verification_store import VerificationStore
 
 logger = logging.getLogger(__name__)
@@ -358,7 +357,8 @@ class LoopClosureDetector:
         self._place_first_frame.extend(ids)
 
     def _add_place(self, frame_id: int, obs: np.ndarray, feats, desc) -> None:
-        self.fabmap.add(obs[None, :], frame_ids=[frame_id])
+        # obs was checked by the map when the frame was processed (a uint8 copy of it)
+        self.fabmap.add_trusted(obs, frame_id=frame_id)
         if self._descriptors is not None:
             self._descriptors.add(desc)
         if self.verification_store is not None and self.geometric_verification:
@@ -426,6 +426,8 @@ class LoopClosureDetector:
         obs = np.asarray(observation)
         if obs.ndim != 1:
             raise ValueError(f"observation must be one vector of shape (n_bits,), got {obs.shape}")
+        # checked once here; the map's per-frame calls below then skip their own checks
+        obs = self.fabmap.check_observation(obs, name="observation")[0]
         desc = None
         if self._descriptors is not None:
             if descriptor is None:
@@ -441,7 +443,7 @@ class LoopClosureDetector:
         self.flush()
         n_places = self.fabmap.n_places
         t0 = time.perf_counter()
-        loglik = self.fabmap.compare(obs[None, :])[0]
+        loglik = self.fabmap.compare_trusted(obs)
         if self._descriptors is not None and n_places > 0:
             from .fusion import fuse_descriptor_similarity
 
@@ -481,8 +483,9 @@ class LoopClosureDetector:
             elif geometric is not None:  # none passed: report the most probable one's check
                 best = int(order[0])
         if best >= 0:
-            others = np.delete(log_post, 1 + best)
-            log_odds = float(log_post[1 + best] - logsumexp(others)) if others.size else np.inf
+            # every hypothesis but the best, in order (np.delete's values, without its cost)
+            others = np.concatenate((log_post[: 1 + best], log_post[2 + best:]))
+            log_odds = float(log_post[1 + best] - logsumexp_rows(others)) if others.size else np.inf
             best_frame = self._place_first_frame[best]
             prob = float(probs[1 + best])
         else:
@@ -505,7 +508,8 @@ class LoopClosureDetector:
             accepted = consistent and all(d for _, _, d in run)
         # features are kept only when they will be verified against
         kept = features if self.geometric_verification else None
-        self._pending.append((int(frame_id), obs.astype(np.uint8, copy=True), kept, desc))
+        # a copy: the checked row may be the caller's own (uint8, contiguous) array
+        self._pending.append((int(frame_id), obs.copy(), kept, desc))
         self._n_frames += 1
         return LoopClosureResult(
             frame=int(frame_id), best_place=best, best_frame=int(best_frame), probability=prob,
@@ -689,6 +693,8 @@ class LoopClosureDetector:
             k = p_frames.size
             if p_obs.shape != (k, V) or has.shape != (k,):
                 raise FormatError("loop-closure state: the window queue is inconsistent")
+            if p_obs.size and p_obs.max() > 1:  # they join the map unchecked (add_trusted)
+                raise FormatError("loop-closure state: the window queue holds non-binary observations")
             feats: list = [None] * k
             if has.any():
                 kp_ptr = np.asarray(arrays["pending_kp_indptr"], dtype=np.int64)

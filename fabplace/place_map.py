@@ -369,6 +369,9 @@ class PlaceMap:
     :meth:`localize`, :meth:`check_observations`, :meth:`check_observation`,
     :meth:`same_model_as`, :meth:`place_models`, :meth:`get_params`, :meth:`empty_like`,
     ``save`` and ``load``. The meaning of the scores is in the module docstring.
+    :meth:`compare_trusted` and :meth:`add_trusted` are the per-frame path of the online
+    loops: one observation that the caller has already checked, the same bits as
+    :meth:`compare` / :meth:`add`; a variant may override them with a faster path.
 
     A variant implements ``n_places``, ``_init_places``, ``_add_places``, ``_update_place_model``,
     ``_set_training_samples``, ``_has_training_samples``, ``_place_scores``,
@@ -573,16 +576,46 @@ class PlaceMap:
         ndarray of int64, shape (n,)
             Indices of the new places.
         """
-        return self._add_checked(self.check_observations(Z), frame_ids)
+        Z = self.check_observations(Z)
+        if Z.shape[0] == 1:  # one frame: the per-frame path
+            fid = None if frame_ids is None else self._frame_ids(frame_ids, 1)[0]
+            return np.array([self.add_trusted(Z[0], fid)], dtype=np.int64)
+        return self._add_checked(Z, frame_ids)
+
+    @staticmethod
+    def _frame_ids(frame_ids, n):
+        ids = [int(f) for f in np.asarray(frame_ids, dtype=np.int64).ravel()]
+        if len(ids) != n:
+            raise ValueError(f"frame_ids has {len(ids)} entries for {n} observations")
+        return ids
+
+    def add_trusted(self, z, frame_id=None) -> int:
+        """:meth:`add` of one observation that is known to be valid (not checked again).
+
+        The per-frame path of the online loops (:func:`fabplace.batch.compare_sequence`,
+        :class:`~fabplace.loop_closure.LoopClosureDetector`), which check their input once.
+
+        Parameters
+        ----------
+        z : ndarray of uint8, shape (V,), C-contiguous
+            A row of what :meth:`check_observations` returned; anything else is undefined
+            behaviour.
+        frame_id : int, optional
+            Default = running count of observations added.
+
+        Returns
+        -------
+        int
+            The new place's index; the map is exactly as after ``add(z, frame_ids=[frame_id])``.
+        """
+        return int(self._add_checked(z[None, :], None if frame_id is None else [frame_id])[0])
 
     def _add_checked(self, Z, frame_ids):
         n = Z.shape[0]
         if frame_ids is None:
             ids = list(range(self._n_frames, self._n_frames + n))
         else:
-            ids = [int(f) for f in np.asarray(frame_ids, dtype=np.int64).ravel()]
-            if len(ids) != n:
-                raise ValueError(f"frame_ids has {len(ids)} entries for {n} observations")
+            ids = self._frame_ids(frame_ids, n)
         new = self._add_places(Z)
         self._frames.extend([f] for f in ids)
         self._n_frames += n
@@ -705,7 +738,26 @@ class PlaceMap:
             Column 0 = new place, column j + 1 = place j: log p(Z_k | hypothesis) up to the
             per-query constant :meth:`log_likelihood_offset` (0 for FAB-MAP 1.0 maps).
         """
-        return self._compare_checked(self.check_observations(Z))
+        Z = self.check_observations(Z)
+        if Z.shape[0] == 1:  # one query: the per-frame path (the same bits)
+            return self.compare_trusted(Z[0])[None, :]
+        return self._compare_checked(Z)
+
+    def compare_trusted(self, z) -> np.ndarray:
+        """:meth:`compare` of one observation that is known to be valid (not checked again).
+
+        Parameters
+        ----------
+        z : ndarray of uint8, shape (V,), C-contiguous
+            A row of what :meth:`check_observations` returned; anything else is undefined
+            behaviour.
+
+        Returns
+        -------
+        ndarray of float64, shape (1 + n_places,)
+            Equal bit for bit to ``compare(z)[0]``.
+        """
+        return self._compare_checked(z[None, :])[0]
 
     def _compare_checked(self, Z):
         out = np.empty((Z.shape[0], 1 + self.n_places), dtype=np.float64)
@@ -753,11 +805,11 @@ class PlaceMap:
             ``log_likelihood`` holds the :meth:`compare` row (up to the per-query constant);
             the posteriors do not depend on it.
         """
-        Z = self.check_observation(z)
+        z = self.check_observation(z)[0]
         lp = self._hypothesis_log_prior(log_prior)
-        match = place_match(self._compare_checked(Z)[0], lp, smoothing=self.smoothing)
-        if add:
-            self._add_checked(Z, None if frame_id is None else [frame_id])
+        match = place_match(self.compare_trusted(z), lp, smoothing=self.smoothing)
+        if add:  # the fused path: checked once, compared, then added
+            self.add_trusted(z, frame_id)
         return match
 
     # ------------------------------------------------------------------ persistence

@@ -5,12 +5,65 @@ place and column j + 1 is place j (openFABMAP's layout).
 """
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from scipy.special import logsumexp
 
-__all__ = ["log_posterior", "smooth", "posterior", "smoothed_posterior", "log_odds", "top_k", "PlaceMatch"]
+__all__ = ["log_posterior", "smooth", "posterior", "smoothed_posterior", "log_odds", "top_k", "PlaceMatch",
+           "logsumexp_rows"]
+
+
+def logsumexp_rows(a, *, keepdims=False):
+    """``scipy.special.logsumexp(a, axis=-1, keepdims=keepdims)``, bit for bit, for float64.
+
+    scipy's own call costs ~100 us whatever the size (array-API dispatch), more than a whole
+    FAB-MAP 2.0 frame; this runs scipy's algorithm (scipy >= 1.15: the maxima are taken out of
+    the sum, ``log1p(sum / n_max) + log(n_max) + max``) with the same numpy operations, so the
+    results are the same bits. Other dtypes, empty arrays and rows whose maximum is not
+    finite go to scipy itself.
+
+    Parameters
+    ----------
+    a : array-like, shape (..., n)
+
+    Returns
+    -------
+    ndarray of float64, shape (..., 1) if ``keepdims`` else (...) (a float for 1-D input)
+    """
+    a = np.asarray(a)
+    if a.dtype != np.float64 or a.size == 0:
+        return logsumexp(a, axis=-1, keepdims=keepdims)
+    if a.ndim == 1:  # one row (the per-frame case): the same steps on scalars
+        a_max = a.max()
+        if not math.isfinite(a_max):
+            return logsumexp(a, axis=-1, keepdims=keepdims)
+        mask = a == a_max
+        m = np.float64(np.count_nonzero(mask))
+        e = np.subtract(a, a_max)
+        np.exp(e, out=e)
+        e[mask] = 0.0
+        s = e.sum()
+        if s != 0:
+            s = s / m
+        out = np.log1p(s) + np.log(m) + a_max
+        return np.array([out]) if keepdims else out
+    a_max = a.max(axis=-1, keepdims=True)
+    if not np.isfinite(a_max).all():
+        return logsumexp(a, axis=-1, keepdims=keepdims)
+    mask = a == a_max
+    m = mask.sum(axis=-1, keepdims=True, dtype=a.dtype)
+    e = np.subtract(a, a_max)
+    np.exp(e, out=e)
+    e[mask] = 0.0  # scipy takes the maxima out of the sum: exp(-inf)
+    s = e.sum(axis=-1, keepdims=True)
+    s = np.where(s == 0, s, s / m)  # s >= 0: scipy's sign handling changes nothing
+    out = np.log1p(s) + np.log(m) + a_max
+    if keepdims:
+        return out
+    out = out[..., 0]
+    return out[()] if out.ndim == 0 else out
 
 
 def top_k(values: np.ndarray, k: int) -> np.ndarray:
@@ -52,9 +105,9 @@ def _as_log_array(x, name):
     a = np.asarray(a, dtype=np.float64)
     if a.ndim not in (1, 2):
         raise ValueError(f"{name} must be 1-D (n_hyp,) or 2-D (n_query, n_hyp), got {a.shape}")
-    if np.any(np.isnan(a)):
-        raise ValueError(f"{name} contains NaN")
-    if np.any(a == np.inf):
+    if a.size and not a.max() < np.inf:  # one pass: the maximum is NaN or +inf if any is
+        if np.any(np.isnan(a)):
+            raise ValueError(f"{name} contains NaN")
         raise ValueError(f"{name} contains +inf; log-probabilities must be < +inf")
     return a
 
@@ -108,7 +161,7 @@ def log_posterior(log_likelihood, log_prior=None) -> np.ndarray:
     # shift by the row maximum first: subtracting logsumexp (~ -1e5) directly would cost
     # ~1e-11 of precision in each log-probability
     shifted = joint - top
-    return shifted - logsumexp(shifted, axis=-1, keepdims=True)
+    return shifted - logsumexp_rows(shifted, keepdims=True)
 
 
 def _check_factor(factor):
@@ -215,7 +268,7 @@ def log_odds(log_likelihood_row, index, *, log_prior=None) -> float:
     index = int(index) % n
     li = joint[index]
     others = np.delete(joint, index)
-    rest = logsumexp(others) if others.size else -np.inf
+    rest = logsumexp_rows(others) if others.size else -np.inf
     if li == -np.inf and rest == -np.inf:
         raise ValueError("every hypothesis has probability 0 (all entries -inf); log-odds undefined")
     if rest == -np.inf:
