@@ -23,7 +23,10 @@ def build_parser() -> argparse.ArgumentParser:
         prog="fabplace",
         description="Probabilistic visual place recognition and loop closure (FAB-MAP). "
                     "Images -> local features -> bag of words -> Chow-Liu tree -> FAB-MAP posterior.",
-        epilog="Start with `fabplace demo`; evaluate a dataset with `fabplace evaluate DIR --out OUT`.",
+        epilog="Start with `fabplace demo`; evaluate a dataset with `fabplace evaluate DIR --out OUT`. "
+               "Exit status: 0 done; 1 the command refused its arguments or inputs (one line on stderr "
+               "says why); 2 bad usage (argparse), or a bad file, image or value met during the work (one "
+               "line on stderr, -vv for the traceback); 130 interrupted (Ctrl-C).",
     )
     parser.add_argument("--version", action="version", version=f"fabplace {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")

@@ -22,6 +22,8 @@ def add_parser(sub) -> None:
     p.add_argument("image")
     p.add_argument("--map", required=True, help="map.npz from `fabplace run`")
     p.add_argument("--top", type=POS_INT, default=5, help="places to list (>= 1)")
+    p.add_argument("--json", action="store_true",
+                   help="the answer is JSON on stdout either way (this flag is accepted for symmetry with run)")
     add_models(p, train=False)
     add_common(p)
     p.set_defaults(func=run)

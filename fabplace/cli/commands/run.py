@@ -1,6 +1,7 @@
 """``fabplace run``: online loop closure over an image folder, or openFABMAP's batch mode on matrices."""
 from __future__ import annotations
 
+import json
 import logging
 import time
 from pathlib import Path
@@ -53,6 +54,10 @@ def add_parser(sub) -> None:
     p.add_argument("--resume", action="store_true",
                    help="images: continue the run from OUT/checkpoint.npz; refused if the images, models or "
                         "settings differ. The result is the same as an uninterrupted run")
+    p.add_argument("--json", action="store_true",
+                   help="print the outcome as one JSON object on stdout instead of sentences (images: frame "
+                        "counts, every accepted loop closure and the output paths; matrices: summary.json's "
+                        "content and the files written)")
     add_image_options(p, on_bad_image="skip")
     add_models(p)
     add_config(p)
@@ -141,6 +146,16 @@ def run(args) -> int:
         done.unlink(missing_ok=True)
     n_acc = sum(r.accepted for r in results)
     n_skip = sum(is_skipped(r) for r in results)
+    if getattr(args, "json", False):
+        print(json.dumps({
+            "n_frames": len(results), "n_accepted": int(n_acc), "n_skipped": int(n_skip),
+            "n_downscaled": len(downscaled), "threshold": cfg["loop_closure"]["threshold"],
+            "loop_closures": [{"frame": r.frame, "best_frame": r.best_frame, "probability": r.probability}
+                              for r in results if r.accepted],
+            "outputs": {"detections": str(out / "detections.csv"), "map": str(out / "map.npz"),
+                        "models": str(out / "models")},
+        }, indent=2))
+        return 0
     print(f"{len(results)} frames, {n_acc} loop closures accepted (p >= {cfg['loop_closure']['threshold']})"
           + (f"; {n_skip} unreadable frames skipped (status 'skipped' in detections.csv)" if n_skip else ""))
     if downscaled:
@@ -195,6 +210,9 @@ def _cmd_run_matrices(args, cfg) -> int:
                                 progress=not args.quiet)
     out = Path(args.out)
     summary, written = write_matrix_outputs(out, matrices, cfg, adapted=bool(getattr(args, "adapt", False)))
+    if getattr(args, "json", False):
+        print(json.dumps({**summary, "outputs": [str(out / name) for name in written]}, indent=2))
+        return 0
     print(f"{Z.shape[0]} queries x {tree.n_words_} words, variant {summary['variant']}: median "
           f"{summary['median_compare_ms'] or 0:.3f} ms per query; best hypothesis is the new place for "
           f"{summary['n_best_new_place']}")
