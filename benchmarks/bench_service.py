@@ -332,6 +332,8 @@ def main(argv=None) -> dict:
     sets = DEFAULT_SET if args.sets is None else args.sets
     paths = paths[:args.frames]
     frames = [p.read_bytes() for p in paths]
+    # the machine may be shared: the load before the run says how far to trust the figures
+    load = list(os.getloadavg()) if hasattr(os, "getloadavg") else None
     with tempfile.TemporaryDirectory(prefix="bench-service-") as tmp:
         tmp = Path(tmp)
         logger.info("server: %d clients x %d frames ...", args.clients, args.frames)
@@ -346,7 +348,8 @@ def main(argv=None) -> dict:
     print(_row("in-process library", library))
     meta = {"python": platform.python_version(), "machine": platform.machine(), "cpus": os.cpu_count(),
             "frames_per_client": args.frames, "warmup": args.warmup, "set": sets,
-            "images": "fabplace/data/demo/images (PNG)", "budget_s": args.budget}
+            "images": "fabplace/data/demo/images (PNG)", "budget_s": args.budget,
+            "load_average_before": load}
     result = {"meta": meta, "server": server, "service_map": service_map, "library": library}
     if args.json:
         Path(args.json).write_text(json.dumps(result, indent=1) + "\n")
