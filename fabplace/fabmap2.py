@@ -373,21 +373,30 @@ class _InvertedIndex:
         """logsumexp over all places from the touched places' defaults and scores (marks set)."""
         if self.n == 0:
             return -np.inf
-        s_all = self.log_sum_defaults()
-        if n_t == self.n:
-            untouched = -np.inf
-        elif n_t == 0:
-            untouched = s_all
-        else:
-            r = np.exp(_lse(touched_defaults) - s_all)
-            if r <= _CANCEL_RATIO:
-                untouched = s_all + np.log1p(-r)
-            else:  # cancellation-prone: the touched places dominate the defaults
-                self.n_fallbacks += 1
-                untouched = _lse(self.defaults[: self.n][self.mark[: self.n] == 0])
+        untouched = self._untouched_lse(
+            n_t, lambda: _lse(touched_defaults),
+            lambda: _lse(self.defaults[: self.n][self.mark[: self.n] == 0]))
         if n_t == 0:
             return float(untouched)
         return float(np.logaddexp(_lse(scores), untouched))
+
+    def _untouched_lse(self, n_t, touched_defaults_lse, exact_untouched_lse):
+        """logsumexp of the untouched places' defaults: all defaults minus the touched ones.
+
+        ``touched_defaults_lse()`` and, when that subtraction would cancel,
+        ``exact_untouched_lse()`` (summed directly) are called only when needed.
+        """
+        s_all = self.log_sum_defaults()
+        if n_t == self.n:
+            return -np.inf
+        if n_t == 0:
+            return s_all
+        r = np.exp(touched_defaults_lse() - s_all)
+        if r <= _CANCEL_RATIO:
+            return s_all + np.log1p(-r)
+        # cancellation-prone: the touched places dominate the defaults
+        self.n_fallbacks += 1
+        return exact_untouched_lse()
 
     def dense(self, zrow):
         out = np.empty(self.n, dtype=np.float64)
@@ -444,24 +453,16 @@ class _InvertedIndex:
         values, so the same bits."""
         if self.n == 0:
             return -np.inf
-        s_all = self.log_sum_defaults()
-        if n_t == self.n:
-            untouched = -np.inf
-        elif n_t == 0:
-            untouched = s_all
-        else:
-            r = np.exp(_lse_from_shifted(md, self._dbuf[:n_t]) - s_all)
-            if r <= _CANCEL_RATIO:
-                untouched = s_all + np.log1p(-r)
-            else:  # cancellation-prone: the touched places dominate the defaults
-                self.n_fallbacks += 1
-                ubuf = np.empty(self.n - n_t, dtype=np.float64)
-                _, mu = _gather_untouched_shifted_jit(self.defaults, self.mark, self.n, ubuf)
-                untouched = _lse_from_shifted(mu, ubuf)
+
+        def exact_untouched():
+            ubuf = np.empty(self.n - n_t, dtype=np.float64)
+            _, mu = _gather_untouched_shifted_jit(self.defaults, self.mark, self.n, ubuf)
+            return _lse_from_shifted(mu, ubuf)
+
+        untouched = self._untouched_lse(n_t, lambda: _lse_from_shifted(md, self._dbuf[:n_t]), exact_untouched)
         if n_t == 0:
             return float(untouched)
         return float(np.logaddexp(_lse_from_shifted(ms, self._sbuf[:n_t]), untouched))
-
 
 class FabMap2(PlaceMap):
     """A FAB-MAP 2.0 map: binary place models in an appendable inverted index.
