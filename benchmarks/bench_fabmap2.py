@@ -6,9 +6,13 @@ are revisits (a place's words, each kept with prob. 0.6, plus 0.3% false positiv
 Prints a table (median over queries) and optionally writes JSON:
 
     python benchmarks/bench_fabmap2.py [--json out.json] [--queries 50] [--million] [--quick]
+    python benchmarks/bench_fabmap2.py --places 10000 1000000 --json OUT   # V = 1000 only
 
 Timed per query (one thread for FabMap, which would otherwise use prange):
-- ``fabmap2_topk``: ``FabMap2.search(z, 10)``: top 10 + normaliser, one index pass (sublinear),
+- ``fabmap2_topk``: ``FabMap2.search_pruned(z, 10)``: the exact top 10 with MaxScore pruning
+  and normaliser bounds (ALGORITHMS.md section 19),
+- ``fabmap2_exhaustive``: ``FabMap2.search(z, 10)``: top 10 + exact normaliser from every
+  posting of the query's words (the baseline, same run; ``topk_over_exhaustive`` = ratio),
 - ``fabmap2_dense``: ``FabMap2.compare(z)`` (dense (1 + n_places) output, O(n_places)),
 - ``fabmap1``: ``FabMap.compare(z)`` with the exact numba kernel (up to 10k places).
 """
@@ -89,13 +93,19 @@ def main():
     ap.add_argument("--queries", type=int, default=50)
     ap.add_argument("--million", action="store_true", help="also 1M places (V=1000 and 10000)")
     ap.add_argument("--quick", action="store_true", help="1k and 10k places only")
+    ap.add_argument("--places", type=int, nargs="+", metavar="N",
+                    help="these map sizes, V = 1000 only (pruned against exhaustive top-k)")
     args = ap.parse_args()
     numba.set_num_threads(1)
     sizes = [1000, 10000] if args.quick else [1000, 10000, 100000]
     if args.million:
         sizes.append(1000000)
+    if args.places:
+        if any(n < 1 for n in args.places):
+            raise SystemExit("fabplace: --places needs sizes >= 1")
+        sizes = sorted(set(args.places))
     rows = []
-    for V in (1000, 10000):
+    for V in ((1000,) if args.places else (1000, 10000)):
         rng = np.random.default_rng(V)
         p = popularity(V)
         tree = synthetic_tree(V, p, rng)
@@ -106,7 +116,7 @@ def main():
             while f2.n_places < n:
                 P = places(min(5000, n - f2.n_places), p, rng)
                 f2.add(P)
-                if n <= 10000:
+                if n <= 10000 and not args.places:
                     f1.add(P)
             build = time.perf_counter() - t0
             src = [int(i) for i in rng.integers(0, n, args.queries)]
@@ -116,6 +126,10 @@ def main():
             Q |= (rng.random(Q.shape) < 0.003).astype(np.uint8)
             visited = [f2.query_stats(z)["postings_visited"] for z in Q]
             hits = sum(int(f2.top_k(z, 1)[0][0] == i) for z, i in zip(Q, src))
+            pruned = [f2.search_pruned(z, 10) for z in Q]
+            same = all(np.array_equal(r.places, f2.search(z, 10)[0]) for r, z in zip(pruned, Q))
+            topk_ms = median_ms(lambda z: f2.search_pruned(z, 10), Q)
+            exhaustive_ms = median_ms(lambda z: f2.search(z, 10), Q)
             row = {
                 "V": V, "n_places": n, "build_s": build,
                 "positive_words_per_query": float(Q.sum(1).mean()),
@@ -123,20 +137,32 @@ def main():
                 "postings_bytes_per_place": f2.postings_nbytes / n,
                 "postings_used_bytes_per_place": 4 * f2.postings_nnz / n,
                 "top1_is_source_place": hits / len(src),
-                "fabmap2_topk_ms": median_ms(lambda z: f2.search(z, 10), Q),
+                "fabmap2_topk_ms": topk_ms,
+                "fabmap2_exhaustive_ms": exhaustive_ms,
+                "topk_over_exhaustive": topk_ms / exhaustive_ms,
+                "pruned_equals_exhaustive": bool(same),
+                "pruned_places_scored": float(np.median([r.stats["places_scored"] for r in pruned])),
+                "pruned_postings_visited": float(np.median([r.stats["postings_visited"]
+                                                            for r in pruned])),
                 "fabmap2_dense_ms": median_ms(f2.compare, Q),
                 "fabmap1_ms": median_ms(f1.compare, Q) if f1.n_places == n else None,
                 "fabmap1_bytes_per_place": 8 * V if f1.n_places == n else None,
             }
             rows.append(row)
             f1r = f"{row['fabmap1_ms']:9.3f}" if row["fabmap1_ms"] is not None else "        -"
-            print(f"V={V:6d} n={n:8d}  fabmap2 top-k+norm {row['fabmap2_topk_ms']:8.3f} ms  "
+            print(f"V={V:6d} n={n:8d}  fabmap2 pruned top-k {row['fabmap2_topk_ms']:8.3f} ms  "
+                  f"exhaustive {row['fabmap2_exhaustive_ms']:8.3f} ms  "
                   f"dense {row['fabmap2_dense_ms']:8.3f} ms  fabmap1 {f1r} ms  "
                   f"visited {row['postings_visited_per_query']:10.0f}  "
                   f"postings {row['postings_bytes_per_place']:6.1f} B/place  "
                   f"top1 {row['top1_is_source_place']:.2f}", flush=True)
         del f1, f2
-    real = real_word_statistics()
+    by_n = {r["n_places"]: r["fabmap2_topk_ms"] for r in rows if r["V"] == 1000}
+    scaling = {f"{b}_over_{a}": by_n[b] / by_n[a] for a in by_n for b in by_n if b > a}
+    if scaling:
+        print("pruned top-k time ratios (V=1000): "
+              + ", ".join(f"{k} = {v:.1f}" for k, v in scaling.items()))
+    real = real_word_statistics() if not args.places else None
     if real:
         print(f"real words (shipped bow bundle, {real['n_words']} words, {real['n_images']} images): "
               f"{real['words_per_image']:.0f} words/image, median postings visited per query = "
@@ -147,7 +173,8 @@ def main():
         meta = {"python": platform.python_version(), "machine": platform.machine(),
                 "numba_threads": 1, "queries": args.queries}
         with open(args.json, "w") as fh:
-            json.dump({"meta": meta, "rows": rows, "real_word_statistics": real}, fh, indent=1)
+            json.dump({"meta": meta, "rows": rows, "topk_scaling": scaling,
+                       "real_word_statistics": real}, fh, indent=1)
 
 
 if __name__ == "__main__":

@@ -17,6 +17,7 @@ import math
 import numbers
 import os
 import threading
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.special import logsumexp
@@ -34,6 +35,24 @@ from ._kernels.inverted import (
     _top_k_lse_jit,
     _top_untouched_jit,
 )
+from ._kernels.topk import (
+    FS_EX_MAX,
+    FS_EX_SUM,
+    FS_PRUNED_MAX,
+    FS_REST,
+    N_FSTATS,
+    N_STATS,
+    ST_BLOCKS_SKIPPED,
+    ST_CHECKPOINTS,
+    ST_LISTS_VISITED,
+    ST_POSTINGS_SKIPPED,
+    ST_POSTINGS_VISITED,
+    ST_PRUNED_TOUCHED,
+    ST_PRUNED_UNTOUCHED,
+    ST_SCORED,
+    _block_maxima_jit,
+    _pruned_top_k_jit,
+)
 from .exceptions import FormatError
 from .io import float_array
 from .place_map import PlaceMap, csr_arrays, saved_sample_indices, updated_models
@@ -41,7 +60,7 @@ from .posterior import logsumexp_rows
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["FabMap2"]
+__all__ = ["FabMap2", "PrunedSearch"]
 
 # untouched mass = S_all * (1 - r), r = touched defaults / all defaults; above this r the
 # subtraction loses too many digits and the untouched defaults are summed explicitly
@@ -49,6 +68,17 @@ _CANCEL_RATIO = 1.0 - 1e-3
 # A query that would visit at least n_places / 2 postings (common words) scores every place
 # directly instead of tracking the touched ones; below this many places it does not matter.
 _DENSE_MIN_PLACES = 4096
+
+# Places per block of the per-block default maxima of the pruned top-k (a power of two).
+_BLOCK = 64
+# Relative rounding tolerance of the pruned top-k's bounds: its partial sums are formed in
+# another order than the exact scores (errors ~1e-15 relative; this leaves a wide margin).
+_PRUNE_TOL = 1e-9
+_METHODS = ("exact", "pruned")
+# The pruned top-k's exchange rate between scoring a place exactly (a few cache misses on
+# the forward index) and visiting one posting (a near-sequential write): measured ~250 at
+# 100k places; lower values visit fewer lists and score more places.
+_EXACT_COST = 64.0
 
 FORMAT_VERSION = 1
 _KIND = "fabmap2_map"
@@ -131,6 +161,19 @@ class _InvertedIndex:
         self.mark = np.empty(0, dtype=np.uint8)
         self.touched = np.empty(0, dtype=np.int32)
         self.n_fallbacks = 0
+        # pruned top-k: words ORed in by update as records [count, words...] (-1: none), an
+        # upper bound of the defaults per block of _BLOCK place ids, and max |default|
+        self.ext_head = np.empty(0, dtype=np.int64)
+        self.ext_pool = np.empty(0, dtype=np.int32)
+        self.ext_used = 0
+        self.blockmax = np.empty(0, dtype=np.float64)
+        self.default_absmax = 0.0
+        self._tpos = np.full(V, -1, dtype=np.int64)
+        self._tbuf = np.empty(2 * V + 1, dtype=np.int64)
+        self._exbuf = np.empty(0, dtype=np.float64)
+        self._cand = np.empty(0, dtype=np.int32)
+        self._bsorted = np.empty(0, dtype=np.float64)  # block maxima, decreasing
+        self._bsorted_blocks = -1  # blocks it was sorted over (-1: stale)
         self.lock = threading.Lock()
         # scratch of the one-observation path: a query has at most n_obs + V <= 2V pairs
         self._qs = np.empty(2 * V + 1, dtype=np.int64)
@@ -198,6 +241,9 @@ class _InvertedIndex:
         self.acc = _grown(self.acc, need)
         self.mark = _grown(self.mark, need, 0)
         self.touched = _grown(self.touched, need)
+        self.ext_head = _grown(self.ext_head, need, -1)
+        # sized by the defaults' capacity: add_one fills that without calling here
+        self.blockmax = _grown(self.blockmax, -(-self.defaults.shape[0] // _BLOCK), -np.inf)
 
     def add(self, Z):
         """Add each row of Z (uint8, (n, V)) as a place; returns their ids."""
@@ -209,6 +255,9 @@ class _InvertedIndex:
         self._append_postings(cols.astype(np.int64), (rows + base).astype(np.int32))
         dflt = np.bincount(rows, weights=self.d1[cols], minlength=n) if n else np.zeros(0)
         self.defaults[base: base + n] = dflt
+        if n:
+            np.maximum.at(self.blockmax, ids // _BLOCK, dflt)
+            self.default_absmax = max(self.default_absmax, float(np.abs(dflt).max()))
         used = int(self.fwd_indptr[base])
         self.fwd_indptr = _grown(self.fwd_indptr, base + n + 1)
         self.fwd_indptr[base + 1: base + n + 1] = used + np.cumsum(np.count_nonzero(Z, axis=1))
@@ -253,6 +302,10 @@ class _InvertedIndex:
             words = self.fwd_indices[used: used + nw].astype(np.int64)
             self._append_postings(words, np.full(nw, i, dtype=np.int32))
         self.defaults[i] = dflt
+        if dflt > self.blockmax[i // _BLOCK]:
+            self.blockmax[i // _BLOCK] = dflt
+        if abs(dflt) > self.default_absmax:
+            self.default_absmax = abs(dflt)
         self.fwd_indptr[i + 1] = used + nw
         self.n = i + 1
         if self.s_all is not None:
@@ -272,8 +325,13 @@ class _InvertedIndex:
         self._append_postings(new.astype(np.int64), np.full(new.size, i, dtype=np.int32))
         self.extra[i] = np.concatenate([self.extra.get(i, np.empty(0, np.int32)),
                                         new.astype(np.int32)])
+        self._append_extra(i, new.astype(np.int32))
         old = self.defaults[i]
         self.defaults[i] = old + self.d1[new].sum()
+        b = i // _BLOCK
+        self.blockmax[b] = max(self.blockmax[b], self.defaults[i])  # stays an upper bound
+        self.default_absmax = max(self.default_absmax, abs(float(self.defaults[i])))
+        self._bsorted_blocks = -1
         if self.s_all is not None:
             r = np.exp(old - self.s_all)
             if r < 0.5:  # removing old from the running sum is then well conditioned
@@ -286,10 +344,23 @@ class _InvertedIndex:
             self.recent.append(i)
         self._maybe_rebuild()
 
+    def _append_extra(self, i, new):
+        """Record place i's ORed-in words for the pruned top-k (old record + ``new``)."""
+        h = int(self.ext_head[i])
+        old = self.ext_pool[h + 1: h + 1 + self.ext_pool[h]] if h >= 0 else new[:0]
+        rec = np.concatenate([np.array([old.size + new.size], dtype=np.int32), old, new])
+        self.ext_pool = _grown(self.ext_pool, self.ext_used + rec.size)
+        self.ext_pool[self.ext_used: self.ext_used + rec.size] = rec
+        self.ext_head[i] = self.ext_used
+        self.ext_used += rec.size  # the old record is left behind (updates are rare)
+
     def _maybe_rebuild(self, force=False):
         if force or len(self.recent) > max(1024, self.n // 32):
             d = self.defaults[: self.n]
             self.order = np.argsort(-d, kind="stable")
+            if self.n:  # exact maxima again (update only ever raises them)
+                _block_maxima_jit(self.defaults, self.n, _BLOCK, self.blockmax)
+                self.default_absmax = float(np.abs(d).max())
             self.valid[: self.n] = 1
             self.in_recent[: self.n] = 0
             self.recent = []
@@ -341,6 +412,82 @@ class _InvertedIndex:
         top = (top_ids[:n_top], top_scores[:n_top]) if k is not None else None
         return (np.arange(n, dtype=np.int64), scores, visited, top,
                 float(lse) if norm else None)
+
+    def pruned(self, zrow, k):
+        """Exact top-k of one query (uint8 (V,), C-contiguous) by MaxScore pruning.
+
+        The same places and score bits as ``query(zrow, k=k)``, without scoring most places
+        (:mod:`fabplace._kernels.topk`).
+
+        Returns
+        -------
+        ids : ndarray of int64, shape (min(k, n),)
+        scores : ndarray of float64, same shape
+        stats : dict
+            Counters of the kernel (places scored, pruned, blocks skipped, postings visited).
+        log_sum : tuple of float
+            (lower, upper) bound of logsumexp of every place's score (no new place).
+        """
+        words = np.flatnonzero(zrow)
+        with self.lock:
+            n = self.n
+            k = min(int(k), n)
+            if k == 0:
+                empty = {"places_scored": 0, "places_pruned": n, "blocks_skipped": 0,
+                         "lists_visited": 0, "postings_visited": 0, "postings_skipped": 0}
+                lse = self.log_sum_defaults() if n == 0 else None
+                return (np.empty(0, np.int64), np.empty(0), empty,
+                        (-np.inf, -np.inf) if lse is not None else (-np.inf, np.inf))
+            qs, ws = self._qs, self._ws
+            m = _query_terms_jit(words, zrow, self.kparent, self.child_indptr,
+                                 self.child_indices, self.d2, self.d3, self.d4, qs, ws)
+            visited_all = int(self.count[qs[:m]].sum())
+            # the exhaustive path sums the dense way exactly when it takes its dense branch
+            dense_order = n >= _DENSE_MIN_PLACES and visited_all >= n // 2
+            wpos = np.maximum(ws[:m], 0.0)
+            order = np.lexsort((self.count[qs[:m]], -wpos)).astype(np.int64)
+            tol = _PRUNE_TOL * (1.0 + float(np.abs(ws[:m]).sum()) + self.default_absmax)
+            if self._exbuf.shape[0] < n:
+                self._exbuf = np.empty(max(n, 2 * self._exbuf.shape[0]), dtype=np.float64)
+                self._cand = np.empty(self._exbuf.shape[0], dtype=np.int32)
+            n_blocks = -(-n // _BLOCK)
+            if self._bsorted_blocks != n_blocks:  # the stopping estimate's view of blocks
+                self._bsorted = -np.sort(-self.blockmax[:n_blocks])
+                self._bsorted_blocks = n_blocks
+            top_ids = np.empty(k, dtype=np.int64)
+            top_scores = np.empty(k, dtype=np.float64)
+            st = np.zeros(N_STATS, dtype=np.int64)
+            fs = np.zeros(N_FSTATS, dtype=np.float64)
+            _pruned_top_k_jit(qs, ws, m, order, self.start, self.count, self.pool,
+                              self.defaults, n, self.fwd_indptr, self.fwd_indices,
+                              self.ext_head, self.ext_pool, self.order, self.valid,
+                              self._tpos, self._tbuf, self.acc, self.mark, self.touched,
+                              self._cand, self._exbuf,
+                              self.blockmax, self._bsorted, _BLOCK, k, dense_order, tol,
+                              _EXACT_COST, top_ids, top_scores, st, fs)
+            bmax = float(self.blockmax[:n_blocks].max())
+            s_all = self.log_sum_defaults()
+        stats = {"places_scored": int(st[ST_SCORED]),
+                 "places_pruned": int(st[ST_PRUNED_TOUCHED] + st[ST_PRUNED_UNTOUCHED]),
+                 "blocks_skipped": int(st[ST_BLOCKS_SKIPPED]),
+                 "lists_visited": int(st[ST_LISTS_VISITED]), "lists": int(m),
+                 "postings_visited": int(st[ST_POSTINGS_VISITED]),
+                 "postings_skipped": int(st[ST_POSTINGS_SKIPPED]),
+                 "checkpoints": int(st[ST_CHECKPOINTS])}
+        # normaliser: the exact scores, plus at most n_p * exp(max bound) for the touched
+        # places pruned and exp(rest) * sum(exp(default)) for the untouched ones pruned
+        # (their scores are <= default + rest); the pruned places add >= 0
+        exact = fs[FS_EX_MAX] + math.log(fs[FS_EX_SUM]) if st[ST_SCORED] else -np.inf
+        parts = [exact]
+        n_pt, n_pu = int(st[ST_PRUNED_TOUCHED]), int(st[ST_PRUNED_UNTOUCHED])
+        if n_pt:
+            parts.append(math.log(n_pt) + fs[FS_PRUNED_MAX] + tol)
+        if n_pu:
+            rest = fs[FS_REST]
+            parts.append(min(s_all + _PRUNE_TOL * (1.0 + abs(s_all)),
+                             math.log(n_pu) + bmax) + rest + tol)
+        upper = _lse(np.asarray(parts, dtype=np.float64))
+        return top_ids, top_scores, stats, (float(exact), float(upper))
 
     def _top_k(self, ids, scores, k):
         k = min(k, self.n)
@@ -463,6 +610,44 @@ class _InvertedIndex:
         if n_t == 0:
             return float(untouched)
         return float(np.logaddexp(_lse_from_shifted(ms, self._sbuf[:n_t]), untouched))
+
+@dataclass(frozen=True)
+class PrunedSearch:
+    """What :meth:`FabMap2.search_pruned` returns for one query.
+
+    Attributes
+    ----------
+    places : ndarray of int64, shape (min(k, n_places),)
+        The k best places, best first (ties: lower index first); exactly those of
+        ``top_k(z, k, method="exact")``.
+    scores : ndarray of float64, same shape
+        Their relative scores, with the exhaustive path's bits.
+    log_normaliser : tuple of float
+        (lower, upper) bound of logsumexp over the new place and all places (equal when
+        ``fell_back``). The lower bound omits the pruned places; the upper one counts each
+        pruned place at its score's upper bound.
+    posterior : tuple of float
+        (lower, upper) bound of the top place's unsmoothed posterior under a uniform prior,
+        ``exp(scores[0] - log_normaliser)``; (0, 0) for an empty map.
+    accepted : bool or None
+        With a threshold t: whether that posterior is >= t, decided exactly (from the bounds
+        when ``lower >= t`` or ``upper < t``, else by the exhaustive search); None without one.
+    fell_back : bool
+        The bounds could not decide, and the exhaustive search ran for this query.
+    stats : dict
+        ``places_scored``, ``places_pruned``, ``blocks_skipped``, ``lists_visited``,
+        ``lists``, ``postings_visited``, ``postings_skipped``, ``checkpoints`` of the pruned
+        pass, and ``fell_back``.
+    """
+
+    places: np.ndarray
+    scores: np.ndarray
+    log_normaliser: tuple
+    posterior: tuple
+    accepted: bool | None
+    fell_back: bool
+    stats: dict = field(default_factory=dict)
+
 
 class FabMap2(PlaceMap):
     """A FAB-MAP 2.0 map: binary place models in an appendable inverted index.
@@ -775,13 +960,19 @@ class FabMap2(PlaceMap):
             out = np.logaddexp(out, self._new_place(Z))
         return out
 
-    def top_k(self, z, k):
+    def top_k(self, z, k, *, method="exact"):
         """The ``k`` best places for one query, best first (ties: lower index first).
 
         Parameters
         ----------
         z : array-like of {0, 1}, shape (V,) or (1, V)
         k : int >= 0
+        method : {"exact", "pruned"}, default="exact"
+            ``"exact"`` visits every posting of the query's words; ``"pruned"`` (MaxScore
+            dynamic pruning, ALGORITHMS.md section 19) skips the places and posting lists
+            that provably cannot enter the top k. Both return the same places and scores
+            (``tests/test_fabmap2_topk.py``); pruning pays on large maps
+            (``benchmarks/results/fabmap2_topk.json``).
 
         Returns
         -------
@@ -789,12 +980,72 @@ class FabMap2(PlaceMap):
         scores : ndarray of float64, same shape
             Relative scores (as in :meth:`scores`).
         """
-        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
-            raise ValueError(f"k must be an integer >= 0, got {k!r}")
+        k = _check_k(k)
+        method = _check_method(method)
         Z = self.check_observation(z)
-        ids, _, visited, top, _ = self._index.query(Z[0], k=int(k))
+        if method == "pruned":
+            ids, scores, stats, _ = self._index.pruned(Z[0], k)
+            self.last_query_stats_ = {"postings_visited": stats["postings_visited"],
+                                      "places_touched": stats["places_scored"], **stats}
+            return ids, scores
+        ids, _, visited, top, _ = self._index.query(Z[0], k=k)
         self.last_query_stats_ = {"postings_visited": visited, "places_touched": int(ids.size)}
         return top
+
+    def search_pruned(self, z, k=1, *, threshold=None) -> PrunedSearch:
+        """Pruned exact top-k, bounds on the normaliser and an exact acceptance decision.
+
+        Parameters
+        ----------
+        z : array-like of {0, 1}, shape (V,) or (1, V)
+        k : int >= 1, default=1
+        threshold : float in (0, 1], optional
+            Accept the top place when its posterior (unsmoothed, uniform prior, new place
+            included, as :meth:`search` defines it) is >= threshold. Decided from the bounds
+            when they allow it, else by the exhaustive :meth:`search` for this query, so the
+            decision is always the exhaustive one.
+
+        Returns
+        -------
+        PrunedSearch
+
+        Notes
+        -----
+        Places pruned have a score <= the bound that pruned them, so the pruned mass is at
+        most ``n_pruned_touched * exp(max bound) + exp(rest) * sum(exp(default_i))``, where
+        ``rest`` is what the posting lists not visited can add; this bounds the normaliser
+        from above, and the places scored bound it from below.
+        """
+        if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
+            raise ValueError(f"k must be an integer >= 1, got {k!r}")
+        if threshold is not None:
+            if isinstance(threshold, bool) or not isinstance(threshold, numbers.Real) \
+                    or not 0.0 < float(threshold) <= 1.0:
+                raise ValueError(f"threshold must be a number in (0, 1], got {threshold!r}")
+            threshold = float(threshold)
+        Z = self.check_observation(z)
+        ids, scores, stats, (lo, hi) = self._index.pruned(Z[0], int(k))
+        new = float(self._new_place(Z)[0])
+        lo, hi = float(np.logaddexp(lo, new)), float(np.logaddexp(hi, new))
+        post = _posterior_bounds(scores, lo, hi)
+        fell_back = False
+        accepted = None
+        if threshold is not None:
+            if post[0] >= threshold:
+                accepted = True
+            elif post[1] < threshold:
+                accepted = False
+            else:  # the bounds straddle the threshold: the exhaustive normaliser decides
+                fell_back = True
+                exact_ids, exact_scores, lse = self.search(Z[0], int(k))
+                ids, scores, lo = exact_ids, exact_scores, float(lse)
+                hi = lo
+                post = ((float(np.exp(scores[0] - lo)),) * 2) if scores.size else (0.0, 0.0)
+                accepted = bool(post[0] >= threshold)
+        stats = {**stats, "fell_back": fell_back}
+        self.last_query_stats_ = {"postings_visited": stats["postings_visited"],
+                                  "places_touched": stats["places_scored"], **stats}
+        return PrunedSearch(ids, scores, (lo, hi), post, accepted, fell_back, stats)
 
     def search(self, z, k):
         """:meth:`top_k` and :meth:`log_normaliser` of one query from a single index pass.
@@ -892,6 +1143,29 @@ class FabMap2(PlaceMap):
             fm._train_index = tix
             fm._training_indices = idx
         return fm
+
+
+def _check_k(k):
+    if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 0:
+        raise ValueError(f"k must be an integer >= 0, got {k!r}")
+    return int(k)
+
+
+def _check_method(method):
+    if not isinstance(method, str) or method not in _METHODS:
+        raise ValueError(f"method must be one of {', '.join(map(repr, _METHODS))}, "
+                         f"got {method!r}")
+    return method
+
+
+def _posterior_bounds(scores, lse_lo, lse_hi):
+    """(lower, upper) bound of the top place's posterior from normaliser bounds, widened by
+    the rounding tolerance so the exhaustive value (other rounding) stays inside."""
+    if scores.size == 0:
+        return (0.0, 0.0)
+    s = float(scores[0])
+    slack = _PRUNE_TOL * (1.0 + abs(s) + abs(lse_hi))
+    return (float(np.exp(s - lse_hi - slack)), float(min(1.0, np.exp(s - lse_lo + slack))))
 
 
 def _csr_parts(prefix, arrays):
