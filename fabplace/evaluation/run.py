@@ -105,6 +105,7 @@ def evaluate_dataset(
     observations: tuple | None = None,
     baseline: str | None = None,
     on_bad_image: str = "error",
+    report: bool = False,
 ) -> dict[str, Any]:
     """Run the protocol matching the dataset's kind and write the outputs.
 
@@ -139,6 +140,10 @@ def evaluate_dataset(
         it counts as a miss in every metric (a query with a true match that is never
         answered), is marked ``status = skipped`` in ``detections.csv`` and listed in
         ``metrics.json["skipped_images"]``.
+    report : bool, default False
+        Also write ``report.html`` and its ``report_files/``
+        (:func:`fabplace.evaluation.html_report.write_html_report`); keeps the posterior
+        matrix even without ``plots``.
 
     Returns
     -------
@@ -154,7 +159,7 @@ def evaluate_dataset(
     if dataset.kind not in RUNNERS:  # the loader refuses other kinds already
         raise ValueError(f"unknown dataset kind {dataset.kind!r}")
     settings = prepare_settings(dataset, models, config, progress=progress, on_bad_image=on_bad_image,
-                                posterior_matrix=plots)
+                                posterior_matrix=plots or report)
     config, descriptor = settings.config, settings.descriptor
     Path(out_dir).mkdir(parents=True, exist_ok=True)  # fail before the work, not after
     t_start = time.perf_counter()
@@ -195,6 +200,11 @@ def evaluate_dataset(
         metrics["route_continuity"] = _check_route(dataset, progress, settings.max_side, skipped_images)
     metrics["seconds_total"] = time.perf_counter() - t_start
     write_evaluation(evaluation, metrics, out_dir, title=dataset.name, plots=plots)
+    if report:
+        from .html_report import write_html_report  # matplotlib and OpenCV only when asked
+
+        page = write_html_report(evaluation, metrics, dataset, out_dir)
+        logger.info("report written to %s", page)
     return metrics
 
 

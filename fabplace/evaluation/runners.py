@@ -190,7 +190,7 @@ def extraction_report(encoder, images, features, batch: EncodedImages | None = N
 
 
 def verify_traverse(log_likelihood: np.ndarray, query_features, map_features, loop_closure: dict,
-                    random_state: int = 0) -> np.ndarray:
+                    random_state: int = 0, *, return_inliers: bool = False):
     """Each query's detection after geometric verification: the online detector's rule.
 
     Parameters
@@ -201,20 +201,28 @@ def verify_traverse(log_likelihood: np.ndarray, query_features, map_features, lo
     loop_closure : dict
         The ``loop_closure`` section (``verify_top_k``, ``ratio``, ``min_inliers``).
     random_state : int
+    return_inliers : bool, default False
+        Also return the inlier counts.
 
     Returns
     -------
     int ndarray, shape (n_query,)
         The first of each query's ``verify_top_k`` most likely references that passes
         (:func:`fabplace.geometry.verify_candidates`); -1 when none does.
+    inliers : int ndarray, shape (n_query,)
+        Only with ``return_inliers``: the inliers of the passing reference, or of the most
+        likely one when none passed (the online detector's report); -1 without a candidate.
     """
     out = np.full(log_likelihood.shape[0], -1, dtype=np.int64)
+    inliers = np.full(log_likelihood.shape[0], -1, dtype=np.int64)
     for i in range(log_likelihood.shape[0]):
         order = top_k(log_likelihood[i, 1:], loop_closure["verify_top_k"])
-        out[i], _ = verify_candidates(query_features[i], order, map_features.__getitem__,
-                                      ratio=loop_closure["ratio"], min_inliers=loop_closure["min_inliers"],
-                                      random_state=random_state)
-    return out
+        out[i], check = verify_candidates(query_features[i], order, map_features.__getitem__,
+                                          ratio=loop_closure["ratio"], min_inliers=loop_closure["min_inliers"],
+                                          random_state=random_state)
+        if check is not None:
+            inliers[i] = check.n_inliers
+    return (out, inliers) if return_inliers else out
 
 
 def _encode(encoder, images, settings: EvaluationSettings, desc: str) -> tuple[EncodedImages, float]:
@@ -390,12 +398,17 @@ def evaluate_traverses(dataset, models, settings: EvaluationSettings, observatio
     loglik = rescore_traverse(loglik, config, map_descriptors=mdesc, query_descriptors=qdesc)
     tol = settings.tolerance
     gt = dilate_ground_truth(dataset.ground_truth, tol) if tol else np.asarray(dataset.ground_truth, dtype=bool)
-    candidates = None
+    candidates = inliers = None
     if lc["geometric_verification"]:
-        candidates = verify_traverse(loglik, qfeats, mfeats, lc, config.get("random_state", 0))
+        candidates, inliers = verify_traverse(loglik, qfeats, mfeats, lc, config.get("random_state", 0),
+                                              return_inliers=True)
     if any_skipped:
         loglik, candidates = _expand_traverse(loglik, candidates, good_m, good_q,
                                               len(dataset.map_images), len(dataset.query_images))
+        if inliers is not None:  # a skipped query was never verified
+            full_inliers = np.full(len(dataset.query_images), -1, dtype=np.int64)
+            full_inliers[good_q] = inliers
+            inliers = full_inliers
     s = traverse_metrics(loglik, gt, smoothing=config["fabmap"]["smoothing"],
                          threshold=lc["threshold"], candidates=candidates)
     recall = recall_at_k(loglik[:, 1:], gt, settings.recall_at)
@@ -418,6 +431,8 @@ def evaluate_traverses(dataset, models, settings: EvaluationSettings, observatio
          "best_image": maps[int(s.best[i])].name if s.best[i] >= 0 else "",
          "posterior": float(s.posterior[i, s.best[i]]) if s.best[i] >= 0 else float("nan"),
          "correct": bool(s.correct[i]), "detection": int(s.detections[i]),
+         "accepted": bool(s.accepted[i]),
+         "n_inliers": int(inliers[i]) if inliers is not None and inliers[i] >= 0 else "",
          "status": "skipped" if i in q_skipped else "ok", "reason": q_skipped.get(i, "")}
         for i in range(len(queries))
     ]

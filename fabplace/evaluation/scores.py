@@ -67,6 +67,9 @@ class TraverseScores:
         The detection after verification (-1: every candidate rejected).
     posterior : ndarray, shape (n_query, n_map)
         Unsmoothed posterior of each reference (the new place left out).
+    accepted : bool ndarray, shape (n_query,)
+        Whether each query's detection passed the acceptance threshold (on the smoothed
+        posterior): the queries counted in ``n_accepted``.
     """
 
     figures: dict[str, Any]
@@ -75,6 +78,7 @@ class TraverseScores:
     best: np.ndarray
     detections: np.ndarray
     posterior: np.ndarray
+    accepted: np.ndarray
 
     def __getitem__(self, key: str):
         return self.figures[key]
@@ -222,4 +226,4 @@ def traverse_metrics(
         "n_queries": int(n),
     }
     return TraverseScores(figures=figures, curve=curve, correct=correct, best=best, detections=det,
-                          posterior=np.exp(lp[:, 1:]))
+                          posterior=np.exp(lp[:, 1:]), accepted=accepted)
