@@ -48,7 +48,8 @@ class MatrixRun:
 
 
 def compare_matrices(observations: np.ndarray, tree, config: dict, *, training_observations=None,
-                     map_observations=None, window: int | None = None, progress: bool = False) -> MatrixRun:
+                     map_observations=None, window: int | None = None, progress: bool = False,
+                     fabmap=None) -> MatrixRun:
     """Compare observation rows openFABMAP's way.
 
     Parameters
@@ -67,12 +68,16 @@ def compare_matrices(observations: np.ndarray, tree, config: dict, *, training_o
         Sequence mode: rows i-window..i-1 are kept out of the hypotheses (default 0). With
         sequence matching it is raised to L, so that a sequence never matches itself.
     progress : bool
+    fabmap : PlaceMap, optional
+        An empty map to use instead of the one the configuration builds (e.g. a
+        :class:`~fabplace.sharded.ShardedFabMap2` with the same settings).
 
     Returns
     -------
     MatrixRun
     """
-    fabmap = build_fabmap(tree, config, training_observations)
+    if fabmap is None:
+        fabmap = build_fabmap(tree, config, training_observations)
     window = 0 if window is None else int(window)
     seq_len = int(config["sequence"]["length"])
     if seq_len and map_observations is None and window < seq_len:
