@@ -7,7 +7,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-__all__ = ["IMAGE_SUFFIXES", "list_images", "frame_range", "training_images", "output_dir", "output_file",
+__all__ = ["IMAGE_SUFFIXES", "list_images", "frame_source", "recording_dataset", "frame_range", "training_images", "output_dir", "output_file",
            "probe_writable", "is_matrix_file", "load_tree", "save_tree"]
 
 IMAGE_SUFFIXES = {".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff"}
@@ -36,6 +36,57 @@ def list_images(paths) -> list[Path]:
         else:
             raise SystemExit(f"fabplace: {p}: no such file or folder")
     return out
+
+
+def frame_source(path, *, topic: str | None = None, every: int = 1):
+    """The frames a command reads from ``path``: an image or dataset folder, a video or a bag.
+
+    Parameters
+    ----------
+    path : path-like
+        A folder of images (or a dataset folder, as :func:`list_images`), an image file, a
+        video file, a ROS 1 ``.bag``, or a ROS 2 bag folder (``.db3`` or MCAP storage).
+    topic : str, optional
+        The image topic of a bag (``--topic``).
+    every : int, default 1
+        Keep every N-th frame (``--every``).
+
+    Returns
+    -------
+    fabplace.frame_sources.FrameSource
+    """
+    from ..frame_sources import FolderFrames, is_container, open_container
+
+    p = Path(path)
+    if is_container(p) or (p.is_file() and p.suffix.lower() not in IMAGE_SUFFIXES):
+        return open_container(p, topic=topic, every=every)  # anything else that is a file: tried as a video
+    if topic is not None:
+        raise SystemExit(f"fabplace: --topic {topic} is for ROS bags and MCAP recordings; {p} is an image "
+                         "folder or file")
+    return FolderFrames(list_images([p]), every=every)
+
+
+def recording_dataset(dataset_dir, recording, out, *, topic: str | None = None, every: int = 1,
+                      on_bad_image: str = "error"):
+    """``evaluate DATASET --images RECORDING``: the dataset with its frames from a video or bag.
+
+    The frames are written to ``OUT/frames/images/`` (PNG, lossless) beside the ground truth
+    with matching names (:func:`fabplace.frame_datasets.write_recording_dataset`).
+
+    Returns
+    -------
+    fabplace.datasets.Dataset
+    """
+    from ..datasets import load_dataset
+    from ..frame_datasets import write_recording_dataset
+    from ..frame_sources import is_container
+
+    p = Path(recording)
+    if p.is_dir() and not is_container(p):
+        raise SystemExit(f"fabplace: --images {p}: give a video file or a ROS bag; an image folder goes in "
+                         "the dataset's images/ folder")
+    source = frame_source(p, topic=topic, every=every)
+    return load_dataset(write_recording_dataset(dataset_dir, source, Path(out) / "frames", on_bad_image=on_bad_image))
 
 
 def frame_range(text: str | None, n: int, flag: str) -> slice:

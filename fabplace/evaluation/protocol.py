@@ -208,7 +208,9 @@ def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool 
     Parameters
     ----------
     encoder : ObservationEncoder
-    images : sequence of paths or arrays
+    images : sequence of paths or arrays, or iterable of :class:`~fabplace.frame_sources.Frame`
+        Frames (of a folder, video or bag) are decoded one at a time by ``Frame.load``;
+        an iterator is consumed lazily.
     descriptor : object with ``compute(image)``, optional
         The whole-image descriptor fused by the detector.
     features : bool, default True
@@ -231,19 +233,24 @@ def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool 
         ``(bits, features, descriptor)``: uint8 (n_bits,), Features or None, float (D,) or None.
         Images are read at the encoder's working resolution (``encoder.max_side``).
     """
+    import itertools
+
     import cv2
 
     from ..encoder import BAD_IMAGE_POLICIES, bad_image_reason, descriptor_input
     from ..exceptions import FabplaceError, ImageError
+    from ..frame_sources import Frame
 
     if on_bad_image not in BAD_IMAGE_POLICIES:
         raise ValueError(f"on_bad_image must be one of {BAD_IMAGE_POLICIES}, got {on_bad_image!r}")
-    for k, p in enumerate(images[start:]):
+    for k, p in enumerate(itertools.islice(images, start, None)):
+        frame = p if isinstance(p, Frame) else None
         try:
-            obs, img, info = encoder.encode_image(p)
+            # a frame's pixels are decoded here, so a bad one meets the bad-image policy too
+            obs, img, info = encoder.encode_image(p if frame is None else frame.load())
             desc = None if descriptor is None else descriptor.compute(descriptor_input(descriptor, img))
         except (FabplaceError, ValueError, cv2.error) as exc:
-            reason = bad_image_reason(p, start + k, exc)
+            reason = bad_image_reason(p if frame is None else frame.label, start + k, exc)
             if on_bad_image == "error":
                 raise ImageError(reason) from exc
             logger.warning("skipping a bad image: %s", reason)

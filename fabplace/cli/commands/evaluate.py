@@ -36,6 +36,9 @@ def add_parser(sub) -> None:
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--tolerance", type=NONNEG_INT, help="match tolerance in frames (default: the dataset's)")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots")
+    p.add_argument("--report", action="store_true",
+                   help="also write OUT/report.html, a self-contained page (thumbnails in OUT/report_files/): "
+                        "figures, PR curve, posterior matrix, true / false / missed pairs, top-5 strips")
     p.add_argument("--adapt", action="store_true",
                    help="fit the models to the map: keep the vocabulary, refit the global-descriptor "
                         "binarizers and the Chow-Liu tree on the reference run (never on the queries)")
@@ -47,6 +50,13 @@ def add_parser(sub) -> None:
                         "cluster representative, fine: nearest image inside) against flat nearest neighbour; "
                         "options below")
     p.add_argument("--top-k-clusters", type=POS_INT, default=1, help="with --hierarchical: clusters searched (default 1)")
+    p.add_argument("--images", metavar="RECORDING",
+                   help="sequence datasets: read the frames from a video file or a ROS 1 / ROS 2 / MCAP bag "
+                        "instead of DATASET/images/ (loops.csv names them frame_000123, as `fabplace run` "
+                        "does); they are written losslessly to OUT/frames/ first")
+    p.add_argument("--topic", help="with --images BAG: the image topic (default: the only one)")
+    p.add_argument("--every", type=POS_INT, default=1, metavar="N",
+                   help="with --images: keep frames 0, N, 2N, ... (loops.csv rows naming other frames are dropped)")
     add_image_options(p, on_bad_image="error")
     add_compact_options(p, seed=False)
     add_models(p)
@@ -59,10 +69,25 @@ def run(args) -> int:
     from ...datasets import load_dataset
     from ...evaluation.run import evaluate_dataset
 
+    recording = getattr(args, "images", None)
+    if not recording and (getattr(args, "topic", None) or getattr(args, "every", 1) != 1):
+        raise SystemExit("fabplace evaluate: --topic and --every go with --images RECORDING (a video or bag)")
+    if args.hierarchical and recording:
+        raise SystemExit("fabplace evaluate: --hierarchical reads the dataset's image folders; --images "
+                         "RECORDING is for the FAB-MAP protocol")
     if args.hierarchical:
+        if args.report:
+            raise SystemExit("fabplace evaluate: --report needs the FAB-MAP protocol; it does not go with "
+                             "--hierarchical")
         return _cmd_evaluate_hierarchical(args)
     cfg = config_from_args(args)
-    dataset = load_dataset(args.dataset)
+    if recording:
+        from ..inputs import recording_dataset
+
+        dataset = recording_dataset(args.dataset, recording, args.out, topic=args.topic, every=args.every,
+                                    on_bad_image=args.on_bad_image)
+    else:
+        dataset = load_dataset(args.dataset)
     models = models_from_args(args)
     if args.adapt:
         from ...training import adapt_models
@@ -75,11 +100,13 @@ def run(args) -> int:
                              "from the map itself; use the mean-field new place")
         models = adapt_models(models, dataset.map_images, progress=not args.quiet, what="reference run")
     evaluate_dataset(dataset, models, image_config(args, cfg), args.out, progress=not args.quiet,
-                     plots=not args.no_plots, baseline=args.baseline, on_bad_image=args.on_bad_image)
+                     plots=not args.no_plots, baseline=args.baseline, on_bad_image=args.on_bad_image,
+                     report=args.report)
     print((Path(args.out) / "metrics.md").read_text())
     print(f"models: {models.source}")
     print(f"outputs in {args.out}: metrics.json, metrics.md, metrics.csv, detections.csv"
-          + ("" if args.no_plots else ", pr_curve.png, posterior_matrix.png"))
+          + ("" if args.no_plots else ", pr_curve.png, posterior_matrix.png")
+          + (", report.html (images in report_files/)" if args.report else ""))
     return 0
 
 

@@ -1,4 +1,5 @@
-"""``fabplace run``: online loop closure over an image folder, or openFABMAP's batch mode on matrices."""
+"""``fabplace run``: online loop closure over an image folder, a video or a ROS bag, or openFABMAP's
+batch mode on matrices."""
 from __future__ import annotations
 
 import json
@@ -7,9 +8,10 @@ import time
 from pathlib import Path
 
 
-from ..inputs import is_matrix_file, list_images, load_tree
+from ..inputs import frame_source, is_matrix_file, load_tree
 from ..options import (
     NONNEG_INT,
+    POS_INT,
     add_common,
     add_config,
     add_image_options,
@@ -18,6 +20,7 @@ from ..options import (
     image_config,
     models_from_args,
 )
+from ..scale import add_shard_options, sharded_map
 
 logger = logging.getLogger("fabplace.cli")
 
@@ -28,16 +31,24 @@ OUTPUTS = [("out", "--out", True)]
 
 def add_parser(sub) -> None:
     p = sub.add_parser(
-        "run", help="online loop closure over an image folder, or batch FAB-MAP on observation matrices",
+        "run", help="online loop closure over an image folder, a video or a ROS bag, or batch FAB-MAP "
+                    "on observation matrices",
         description="Images: process them in sorted-name order as one online sequence (detections.csv, "
-                    "map.npz). Observation matrices (--observations TEST.npy|.npz|.yml): openFABMAP's "
+                    "map.npz); a video file or a ROS 1 / ROS 2 / MCAP bag (--topic) is read frame by frame "
+                    "the same way, its frames named frame_000123 and their timestamps in detections.csv. "
+                    "Observation matrices (--observations TEST.npy|.npz|.yml): openFABMAP's "
                     "batch mode, each row compared with the new place and all earlier rows, then added "
                     "(or with --map-observations: against a fixed map); writes posteriors.npy "
                     "(n, n+1; column 0 = new place, column j+1 = place j), log_likelihoods.npy, "
                     "results.txt (openFABMAP's text layout), timings.csv and summary.json.",
         epilog="Example: fabplace run --observations test.npy --train-observations train.npy "
                "--variant fabmap2 --out out/")
-    p.add_argument("images", nargs="?", help="image folder (or dataset folder)")
+    p.add_argument("images", nargs="?", help="image folder (or dataset folder), video file, ROS 1 .bag, "
+                   "or ROS 2 bag folder (.db3 or MCAP storage)")
+    p.add_argument("--topic", help="bags: the sensor_msgs/Image or CompressedImage topic to read (default: "
+                   "the only image topic; an error lists them when there are several)")
+    p.add_argument("--every", type=POS_INT, default=1, metavar="N",
+                   help="keep every N-th frame of the folder, video or bag: frames 0, N, 2N, ... (default 1)")
     p.add_argument("--out", required=True, help="output folder")
     p.add_argument("--train-observations", metavar="FILE",
                    help="training observation matrix (.npy / .npz / openFABMAP BOWImageDescs .yml): "
@@ -59,6 +70,7 @@ def add_parser(sub) -> None:
                         "counts, every accepted loop closure and the output paths; matrices: summary.json's "
                         "content and the files written)")
     add_image_options(p, on_bad_image="skip")
+    add_shard_options(p)
     add_models(p)
     add_config(p)
     add_common(p)
@@ -76,15 +88,20 @@ def run(args) -> int:
         if getattr(args, "checkpoint_every", None) or getattr(args, "resume", False):
             raise SystemExit("fabplace run: --checkpoint-every and --resume are for image folders; a run over "
                              "observation matrices (--observations FILE) is one batch comparison")
+        if getattr(args, "topic", None) or getattr(args, "every", 1) != 1:
+            raise SystemExit("fabplace run: --topic and --every read frames of a video, bag or folder, not "
+                             "observation matrices (--observations FILE)")
         return _cmd_run_matrices(args, cfg)
-    for flag in ("train_observations", "map_observations", "tree", "adapt"):
+    for flag in ("train_observations", "map_observations", "tree", "adapt", "shards", "workers", "scheduler"):
         if getattr(args, flag, None):
             raise SystemExit(f"fabplace run: --{flag.replace('_', '-')} goes with --observations FILE "
                              "(an observation matrix), not with images")
     if not args.images:
-        raise SystemExit("fabplace run: give an image folder, or --observations FILE (an observation matrix)")
+        raise SystemExit("fabplace run: give an image folder, a video or a bag, or --observations FILE (an "
+                         "observation matrix)")
+    # opened (and its topic checked) before the models load: a wrong --topic is found at once
+    source = frame_source(args.images, topic=getattr(args, "topic", None), every=getattr(args, "every", 1))
     models = models_from_args(args)
-    images = list_images([args.images])
     if not models.encoder.uses_words:
         cfg["loop_closure"]["geometric_verification"] = False
     from ...evaluation.protocol import is_skipped
@@ -103,14 +120,19 @@ def run(args) -> int:
     every = int(getattr(args, "checkpoint_every", 0) or 0)
     if every < 0:
         raise SystemExit(f"fabplace run: --checkpoint-every must be >= 0 frames (0 = none), got {every}")
-    fingerprint = run_fingerprint(images, models, cfg)
+    from ...frame_sources import FolderFrames
+
+    if isinstance(source, FolderFrames):  # as before: the file names (checkpoints stay valid)
+        fingerprint = run_fingerprint(source.paths, models, cfg)
+    else:  # the recording's name, size, topic and subsampling
+        fingerprint = {**run_fingerprint([], models, cfg), **source.identity()}
     if getattr(args, "resume", False):
         if not ckpt.is_file():
             raise SystemExit(f"fabplace run: --resume: no checkpoint in {out} ({ckpt.name}); run without --resume")
         notes: dict = {}
         detector, results = load_run_checkpoint(ckpt, fabmap, fingerprint, verification_store_path=store_path,
                                                 extra=notes)
-        logger.info("resuming at frame %d of %d from %s", len(results), len(images), ckpt)
+        logger.info("resuming at frame %d of %s from %s", len(results), source.expected_count() or "?", ckpt)
     else:
         if ckpt.exists():
             raise SystemExit(f"fabplace run: {ckpt} holds an unfinished run; continue it with --resume, "
@@ -121,15 +143,31 @@ def run(args) -> int:
     if getattr(args, "resume", False):  # the reasons of frames skipped before the checkpoint
         skipped.update({int(k): str(v) for k, v in notes.get("skipped", {}).items()})
     downscaled: list[int] = []  # frames shrunk to the working resolution (this session)
-    frames = encode_frames(models.encoder, images, descriptor=descriptor, features=gv, start=len(results),
-                           on_bad_image=args.on_bad_image, skipped=skipped, downscaled=downscaled)
-    results = run_frames(detector, frames, start=len(results), total=len(images), results=results,
+    names: list[str] = []  # per frame: its name and timestamp, as the source hands it out
+    stamps: list = []
+
+    def tracked(frames):
+        for frame in frames:
+            names.append(frame.name)
+            stamps.append(frame.timestamp)
+            yield frame
+
+    # a resumed run re-reads the frames before the checkpoint for their names only (no decoding)
+    frames = encode_frames(models.encoder, tracked(source.frames(skip=len(results))), descriptor=descriptor,
+                           features=gv, start=len(results), on_bad_image=args.on_bad_image, skipped=skipped,
+                           downscaled=downscaled)
+    results = run_frames(detector, frames, start=len(results), total=source.expected_count(), results=results,
                          checkpoint_every=every, progress=not args.quiet,
                          on_checkpoint=lambda det, res: save_run_checkpoint(
                              ckpt, det, res, fingerprint, extra={"skipped": {str(k): v for k, v in skipped.items()}}))
+    if not results:
+        raise SystemExit(f"fabplace run: {args.images}: no frame could be read ({source.describe()})")
+    if len(names) != len(results):  # the recording ended before the frames the checkpoint holds
+        raise SystemExit(f"fabplace run: {args.images} now holds {len(names)} frames, fewer than the "
+                         f"{len(results)} of the checkpoint; resume with the same recording")
     write_csv(out / "detections.csv", [
-        {"frame": r.frame, "image": images[r.frame].name, "best_frame": r.best_frame,
-         "best_image": images[r.best_frame].name if r.best_frame >= 0 else "",
+        {"frame": r.frame, "image": names[r.frame], "timestamp": stamps[r.frame], "best_frame": r.best_frame,
+         "best_image": names[r.best_frame] if r.best_frame >= 0 else "",
          "probability": r.probability, "new_place_probability": r.new_place_probability,
          "log_odds": r.log_odds, "accepted": r.accepted,
          "status": "skipped" if is_skipped(r) else "ok", "reason": skipped.get(r.frame, "")} for r in results])
@@ -206,8 +244,12 @@ def _cmd_run_matrices(args, cfg) -> int:
         M = load_observation_matrix(args.map_observations)
         if M.shape[1] != tree.n_words_:
             raise SystemExit(f"fabplace run: --map-observations has {M.shape[1]} words per row, the tree {tree.n_words_}")
-    matrices = compare_matrices(Z, tree, cfg, training_observations=train, map_observations=M, window=args.window,
-                                progress=not args.quiet)
+    from ...evaluation.protocol import build_fabmap
+
+    # --shards: the same map spread over shards (in this process, or on Dask with --workers/--scheduler)
+    with sharded_map(args, build_fabmap(tree, cfg, train), train) as fabmap:
+        matrices = compare_matrices(Z, tree, cfg, training_observations=train, map_observations=M,
+                                    window=args.window, progress=not args.quiet, fabmap=fabmap)
     out = Path(args.out)
     summary, written = write_matrix_outputs(out, matrices, cfg, adapted=bool(getattr(args, "adapt", False)))
     if getattr(args, "json", False):
