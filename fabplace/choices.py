@@ -11,6 +11,7 @@ from __future__ import annotations
 __all__ = [
     "VARIANTS", "NEW_PLACE_MODELS", "EXTRACTORS", "DESCRIPTORS", "BINARIZATION_MODES",
     "VOCABULARY_ALGORITHMS", "CLUSTER_METHODS", "METRICS", "BASELINES", "BAD_IMAGE_POLICIES",
+    "CONTRAST_MODES",
 ]
 
 #: FAB-MAP inference variants (:func:`fabplace.maps.make_map`).
@@ -34,3 +35,5 @@ METRICS = ("euclidean", "cosine", "correlation")
 BASELINES = ("thumbnail",)
 #: What to do with an unreadable or unusable image (:data:`fabplace.encoder.BAD_IMAGE_POLICIES`).
 BAD_IMAGE_POLICIES = ("error", "skip")
+#: How sequence matching uses its contrast window (:data:`fabplace.sequence.CONTRAST_MODES`).
+CONTRAST_MODES = ("blend", "local")

@@ -17,7 +17,7 @@ import math
 from dataclasses import dataclass
 from typing import Any, Mapping
 
-from .choices import NEW_PLACE_MODELS, VARIANTS
+from .choices import CONTRAST_MODES, NEW_PLACE_MODELS, VARIANTS
 from .exceptions import FabplaceError
 from .validation import is_jsonable
 
@@ -142,8 +142,11 @@ SCHEMA: dict[str, Any] = {
         # the K summed frames are not independent: their log-likelihood is divided by this
         "temperature": Option("float", 1.0, "divides the summed sequence log-likelihood", low=0.0,
                               low_open=True),
-        "contrast_window": Option("int", None, "local contrast normalisation over +-R places "
-                                  "(none = the whole row)", low=1, nullable=True),
+        # R = 10 is SeqSLAM's published window (fabplace.sequence.DEFAULT_CONTRAST_WINDOW)
+        "contrast_window": Option("int", 10, "R of the local contrast normalisation, in places "
+                                  "(none = whole-row z-score only)", low=1, nullable=True),
+        "contrast": Option("str", "blend", "how the window is used: blend = whole-row plus local "
+                           "z-score, local = SeqSLAM's local z-score alone", choices=CONTRAST_MODES),
     },
     "evaluation": {
         # None: use the dataset's match_tolerance_frames (traverses: 0, matches.csv is final)

@@ -66,7 +66,7 @@ _STATE_PARAMS = (
     "window", "threshold", "geometric_verification", "min_inliers", "ratio", "verify_top_k",
     "lazy_verification", "consistency", "consistency_tolerance", "motion_model", "p_new_place",
     "motion_bias", "random_state", "descriptor_weight", "similarity", "sequence_length",
-    "sequence_temperature", "sequence_contrast_window",
+    "sequence_temperature", "sequence_contrast_window", "sequence_contrast",
 )
 
 
@@ -170,8 +170,11 @@ class LoopClosureDetector:
         :data:`fabplace.sequence.DEFAULT_VELOCITIES`).
     sequence_temperature : float, default 1.0
         Divides the sequence log-likelihood (:class:`fabplace.sequence.SequenceMatcher`).
-    sequence_contrast_window : int, optional
-        Local contrast normalisation window (None = over all places).
+    sequence_contrast_window : int or None, default 10
+        R of the contrast window in places (None = whole-row z-score only;
+        :func:`fabplace.sequence.contrast_normalize`).
+    sequence_contrast : {"blend", "local"}, default "blend"
+        How the window is used (:func:`fabplace.sequence.contrast_normalize`).
     verification_store : VerificationStore, optional
         Where the places' local features are kept for geometric verification; it must be
         empty. Default: a new in-RAM store when ``geometric_verification`` is on (none when
@@ -208,7 +211,8 @@ class LoopClosureDetector:
         sequence_length: int = 0,
         sequence_velocities=None,
         sequence_temperature: float = 1.0,
-        sequence_contrast_window: int | None = None,
+        sequence_contrast_window: int | None = 10,  # fabplace.sequence.DEFAULT_CONTRAST_WINDOW
+        sequence_contrast: str = "blend",
         verification_store: VerificationStore | None = None,
     ):
         from .fusion import DescriptorMap
@@ -243,6 +247,7 @@ class LoopClosureDetector:
         self.similarity = similarity
         self.sequence_temperature = float(sequence_temperature)
         self.sequence_contrast_window = sequence_contrast_window
+        self.sequence_contrast = sequence_contrast
         if not (np.isfinite(float(descriptor_weight)) and float(descriptor_weight) >= 0):
             raise ValueError(f"descriptor_weight must be >= 0, got {descriptor_weight}")
         self.descriptor_weight = float(descriptor_weight)
@@ -252,7 +257,8 @@ class LoopClosureDetector:
         self.sequence_length = int(sequence_length)
         self._sequence = (
             SequenceMatcher(self.sequence_length, velocities=sequence_velocities,
-                            temperature=sequence_temperature, contrast_window=sequence_contrast_window)
+                            temperature=sequence_temperature, contrast_window=sequence_contrast_window,
+                            contrast=sequence_contrast)
             if self.sequence_length > 0 else None
         )
         if verification_store is not None:
@@ -634,6 +640,8 @@ class LoopClosureDetector:
             raise ValueError(f"from_state needs an empty map; this one has {fabmap.n_places} places")
         try:
             config = dict(params["config"])
+            # states written before the blend existed used the window as SeqSLAM's local z-score
+            config.setdefault("sequence_contrast", "local")
             ident = params["map"]
             vel = arrays.get("sequence_velocities")
             det = cls(fabmap, **config, sequence_velocities=vel)

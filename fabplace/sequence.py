@@ -10,6 +10,9 @@ The computation, for query i and map place j:
 1. *Contrast normalisation* (:func:`contrast_normalize`): every row of the per-frame score
    matrix is z-scored over the places it was compared with, so that frames which look like
    everything (a tunnel, a blank wall) stop dominating, and every frame has the same say.
+   By default this whole-row z-score is blended with SeqSLAM's local one (over +-10
+   places), which also removes slow drifts of similarity along the map (README:
+   nordland summer -> winter 0.612 -> 0.814 at L = 20, corridor 0.865 -> 0.910).
 2. *Causal alignment* (:func:`sequence_scores`): ``Seq(i, j) = max_v (1/K) sum_k Z(i - k,
    round(j - v k))`` for k = 0..K-1, K = min(L, i + 1), over the velocities v (map frames per
    query frame). Only rows <= i are read, so the offline figures are what an online run
@@ -35,17 +38,24 @@ from collections import deque
 
 import numpy as np
 
+from . import choices
 from ._kernels.sequence import _align_all, _align_row
 
 __all__ = [
     "default_velocities", "contrast_normalize", "sequence_scores", "sequence_log_likelihood",
-    "SequenceMatcher", "route_continuity", "ROUTE_CONTINUITY_MIN",
+    "SequenceMatcher", "route_continuity", "ROUTE_CONTINUITY_MIN", "CONTRAST_MODES", "DEFAULT_CONTRAST_WINDOW",
 ]
 
 #: Below this :func:`route_continuity` a run is not treated as a route (evaluate warns when
 #: sequence matching is asked for). Measured on the thumbnails of the shared data: lip6 0.65,
 #: corridor 0.98, nordland (every 10th frame) 0.43; the same frames shuffled 0.01-0.06.
 ROUTE_CONTINUITY_MIN = 0.2
+
+#: How the contrast window is used (:func:`contrast_normalize`).
+CONTRAST_MODES = choices.CONTRAST_MODES
+
+#: R of the contrast window, in places: SeqSLAM's published value (Milford & Wyeth 2012).
+DEFAULT_CONTRAST_WINDOW = 10
 
 #: Relative speeds tried by default: map frames per query frame, 0.8 to 1.25 in 7 steps.
 DEFAULT_VELOCITIES = (0.8, 0.875, 0.95, 1.0, 1.075, 1.15, 1.25)
@@ -74,7 +84,7 @@ def _check_velocities(velocities) -> np.ndarray:
     return v
 
 
-def contrast_normalize(scores, *, window: int | None = None) -> np.ndarray:
+def contrast_normalize(scores, *, window: int | None = None, mode: str = "local") -> np.ndarray:
     """Z-score each row of a score matrix over its finite entries.
 
     Parameters
@@ -83,14 +93,51 @@ def contrast_normalize(scores, *, window: int | None = None) -> np.ndarray:
         Higher = more similar. ``-inf`` or NaN marks a place the query was not compared
         with; it becomes 0 (the row mean) in the output.
     window : int, optional
-        Local contrast normalisation (SeqSLAM): each entry is z-scored over the places
-        within ``window`` of it instead of the whole row.
+        R, in places. None: the whole row only.
+    mode : {"local", "blend"}, default "local"
+        How the window is used. ``"local"``: SeqSLAM's local contrast normalisation, each
+        entry z-scored over the places within R of it. ``"blend"``: the sum of the
+        whole-row and the local z-scores, z-scored over the row again. Local
+        normalisation alone removes a slow drift of similarity along the map (a stretch
+        of snowy forest that resembles every winter query) but also flattens a true peak
+        among look-alike neighbours (a corridor); the blend keeps both cues, and its unit
+        spread keeps the sequence posterior's scale (the new-place term is a row z-score).
 
     Returns
     -------
     ndarray of float64, shape (n_query, n_map)
         Rows with fewer than two finite entries, or no spread, are all 0.
     """
+    if mode not in CONTRAST_MODES:
+        raise ValueError(f"mode must be one of {CONTRAST_MODES}; got {mode!r}")
+    if mode == "blend" and window is not None:
+        return _blend(scores, window)[0]
+    return _zscore(scores, window)
+
+
+def _blend(scores, window: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The blended z-score and the affine map it applied to (row z + local z).
+
+    Returns
+    -------
+    Z : ndarray of shape (n_query, n_map)
+    mean, sd : ndarray of shape (n_query,)
+        Per row, the blend is ``(row z + local z - mean) / sd`` (sd 0: an all-zero row).
+    """
+    S = np.asarray(scores, dtype=np.float64)
+    ok = np.isfinite(S)
+    both = np.where(ok, _zscore(S, None) + _zscore(S, window), np.nan)
+    Z = _zscore(both, None)
+    n = ok.sum(axis=1)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n > 0, np.nansum(both, axis=1) / np.maximum(n, 1), 0.0)
+        sd = np.sqrt(np.where(n > 0, np.nansum((both - mean[:, None]) ** 2, axis=1) / np.maximum(n, 1), 0.0))
+    sd = np.where(np.any(Z != 0.0, axis=1), sd, 0.0)
+    return Z, mean, sd
+
+
+def _zscore(scores, window: int | None) -> np.ndarray:
+    """Whole-row (``window=None``) or local z-score; see :func:`contrast_normalize`."""
     S = np.asarray(scores, dtype=np.float64)
     if S.ndim != 2:
         raise ValueError(f"scores must be 2-D (n_query, n_map), got shape {S.shape}")
@@ -215,8 +262,10 @@ class SequenceMatcher:
         Default :data:`DEFAULT_VELOCITIES`.
     temperature : float, default 1.0
         See :func:`sequence_log_likelihood`.
-    contrast_window : int, optional
-        Local contrast normalisation window (None = whole row).
+    contrast_window : int or None, default :data:`DEFAULT_CONTRAST_WINDOW`
+        R of the contrast window (None = whole-row normalisation only).
+    contrast : {"blend", "local"}, default "blend"
+        How the window is used (:func:`contrast_normalize`).
 
     Notes
     -----
@@ -224,14 +273,20 @@ class SequenceMatcher:
     """
 
     def __init__(self, length: int, *, velocities=None, temperature: float = 1.0,
-                 contrast_window: int | None = None):
+                 contrast_window: int | None = DEFAULT_CONTRAST_WINDOW, contrast: str = "blend"):
         self.length = _check_length(length)
         self.velocities = _check_velocities(velocities)
         if not (isinstance(temperature, (int, float, np.floating)) and np.isfinite(temperature)
                 and temperature > 0):
             raise ValueError(f"temperature must be > 0; got {temperature!r}")
         self.temperature = float(temperature)
+        if contrast_window is not None and (isinstance(contrast_window, bool) or int(contrast_window) != contrast_window
+                                            or contrast_window < 1):
+            raise ValueError(f"contrast_window must be a positive integer or None; got {contrast_window!r}")
+        if contrast not in CONTRAST_MODES:
+            raise ValueError(f"contrast must be one of {CONTRAST_MODES}; got {contrast!r}")
         self.contrast_window = contrast_window
+        self.contrast = contrast
         self._rows: deque = deque(maxlen=self.length)  # (z over places, z of new place, spread)
         self.last_score_: np.ndarray | None = None
 
@@ -268,7 +323,14 @@ class SequenceMatcher:
             if sd > 1e-12 * (1.0 + abs(mu)):
                 z_new = (ll[0] - mu) / sd if np.isfinite(ll[0]) else 0.0
                 spread = sd
-        z = contrast_normalize(places[None, :], window=self.contrast_window)[0]
+        if self.contrast == "blend" and self.contrast_window is not None:
+            zb, b_mean, b_sd = _blend(places[None, :], self.contrast_window)
+            z = zb[0]
+            # the new place goes through the same affine map as the places' row z-scores;
+            # it has no neighbours along the route, so its local term is 0
+            z_new = (z_new - b_mean[0]) / b_sd[0] if b_sd[0] > 0 else 0.0
+        else:
+            z = contrast_normalize(places[None, :], window=self.contrast_window, mode=self.contrast)[0]
         self._rows.append((z, z_new, spread))
         n_map = places.size
         if n_map == 0:

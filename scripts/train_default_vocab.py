@@ -9,6 +9,13 @@ binarised by training quantiles (one-hot, K=4); a Chow-Liu tree over each bundle
 peers of the core issue used.
 
     python scripts/train_default_vocab.py [--data ../shared/data] [--out vocab]
+
+``--orb`` writes the ORB bundle ``orb.*`` instead (``--models-name orb``): ORB detected on a 2x
+upsample of lip6's 240x192 frames (``min_side=384``), at most 1000 keypoints, 1500 words by
+k-majority (seed 0, at most 200k descriptors), visual words only. Use it with
+``--set loop_closure.min_inliers=40`` (see vocab/README.md for why and what it measures).
+
+    python scripts/train_default_vocab.py --orb
 """
 import argparse
 import json
@@ -30,10 +37,13 @@ def main():
     ap.add_argument("--frames", default="0:460")
     ap.add_argument("--extractor", default="sift")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--orb", action="store_true", help="write the ORB bundle vocab/orb.* (words only) instead")
     args = ap.parse_args()
     ds = load_dataset(Path(args.data) / "lip6-outdoor")
     a, b = (int(x) for x in args.frames.split(":"))
     images = ds.map_images[a:b]
+    if args.orb:
+        return train_orb(images, args)
     t0 = time.perf_counter()
     models = train_models(images, extractor=args.extractor, n_words=args.n_words, random_state=args.seed, progress=True)
     seconds = time.perf_counter() - t0
@@ -48,6 +58,26 @@ def main():
     seconds = time.perf_counter() - t0
     X = models.training_observations
     print(json.dumps({**params, "seconds": round(seconds, 1), "mean_words_per_image": float(X.sum(1).mean())}))
+
+
+#: The ORB bundle's extractor: lip6's 240x192 frames leave ORB's 31-pixel patches and border
+#: little room, so it detects on a 2x upsample (min_side 384) and keeps up to 1000 keypoints.
+ORB_PARAMS = {"n_features": 1000, "min_side": 384}
+
+
+def train_orb(images, args):
+    """Train and write ``orb.encoder.npz``, ``orb.tree.npz`` and ``orb.train.npz``."""
+    t0 = time.perf_counter()
+    models = train_models(images, extractor="orb", extractor_params=ORB_PARAMS, n_words=args.n_words,
+                          random_state=args.seed, progress=True)
+    params = {"dataset": "lip6-outdoor", "frames": args.frames, "extractor": "orb", "extractor_params": ORB_PARAMS,
+              "n_words": args.n_words, "seed": args.seed, "first_image": images[0].name,
+              "last_image": images[-1].name, "n_images": len(images)}
+    for p in save_models(models, args.out, "orb", params=params):
+        print(f"wrote {p} ({p.stat().st_size / 1e6:.2f} MB)")
+    X = models.training_observations
+    print(json.dumps({**params, "seconds": round(time.perf_counter() - t0, 1),
+                      "mean_words_per_image": float(X.sum(1).mean())}))
 
 
 if __name__ == "__main__":

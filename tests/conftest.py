@@ -129,6 +129,24 @@ def fuzz_check() -> FuzzCheck:
     return _FUZZ
 
 
+@pytest.fixture
+def start_server(tmp_path):
+    """Factory of ``fabplace serve`` subprocesses on 127.0.0.1 (``helpers.ServiceServer``):
+    ``start_server(data=None, *args, env=None)``; every server is SIGKILLed afterwards."""
+    from helpers import ServiceServer
+
+    started = []
+
+    def start(data=None, *args: str, env: dict | None = None) -> ServiceServer:
+        s = ServiceServer(data or tmp_path / "data", *args, env=env)
+        started.append(s)
+        return s
+
+    yield start
+    for s in started:
+        s.kill()
+
+
 @pytest.hookimpl(hookwrapper=True)
 def pytest_runtest_call(item):
     t0 = time.process_time()

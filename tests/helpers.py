@@ -6,6 +6,13 @@ only the inputs the tests build.
 """
 from __future__ import annotations
 
+import importlib.util
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -112,3 +119,69 @@ def damaged(raw: bytes, damage) -> bytes:
     if how == "truncate":
         return bytes(out[:i])
     return bytes(out[:i]) + blob + bytes(out[i + length:])
+
+
+# ------------------------------------------------------------------- the service's server
+#: Skip marker of the tests that start ``fabplace serve`` (they need the ``[serve]`` extra).
+_SERVE_MISSING = [m for m in ("fastapi", "uvicorn", "httpx") if importlib.util.find_spec(m) is None]
+needs_serve = pytest.mark.skipif(bool(_SERVE_MISSING), reason=f"needs the [serve] extra (pip install "
+                                 f"'fabplace[serve]'); missing: {', '.join(_SERVE_MISSING)}")
+
+SERVER_HTTP_TIMEOUT = 60.0  # seconds per request (a loaded 2-core machine; encoding is ~0.1 s)
+SERVER_START_TIMEOUT = 90.0  # seconds for a server to answer /health
+
+
+def free_port() -> int:
+    """A TCP port free on 127.0.0.1 now."""
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class ServiceServer:
+    """One ``python -m fabplace serve`` subprocess on 127.0.0.1 (the ``start_server`` fixture of
+    ``conftest.py`` starts them and SIGKILLs them afterwards).
+
+    Its output goes to ``data.parent / server-<port>.log``; readiness is a bounded poll of
+    ``/health``; every request has a timeout.
+    """
+
+    def __init__(self, data: Path, *args: str, env: dict | None = None):
+        import httpx
+
+        self.port = free_port()
+        self.url = f"http://127.0.0.1:{self.port}"
+        self.log = open(data.parent / f"server-{self.port}.log", "w+")
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "fabplace", "serve", "--port", str(self.port), "--data", str(data), *args],
+            stdout=self.log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
+        self.headers = {}
+        deadline = time.monotonic() + SERVER_START_TIMEOUT
+        while True:
+            if self.proc.poll() is not None:
+                self.log.seek(0)
+                pytest.fail(f"the server exited with {self.proc.returncode}: {self.log.read()[-2000:]}")
+            try:
+                # any answer (even 401) means it is listening
+                httpx.get(f"{self.url}/health", timeout=2.0)
+                return
+            except httpx.TransportError:
+                if time.monotonic() > deadline:
+                    self.kill()
+                    pytest.fail(f"the server did not answer within {SERVER_START_TIMEOUT} s")
+                time.sleep(0.2)
+
+    def request(self, method: str, path: str, **kw):
+        import httpx
+
+        headers = {**self.headers, **kw.pop("headers", {})}
+        return httpx.request(method, f"{self.url}{path}", headers=headers, timeout=SERVER_HTTP_TIMEOUT, **kw)
+
+    def post_image(self, path: str, image: Path, content_type: str = "image/png"):
+        return self.request("POST", path, content=image.read_bytes(), headers={"Content-Type": content_type})
+
+    def kill(self) -> None:
+        if self.proc.poll() is None:
+            self.proc.send_signal(signal.SIGKILL)
+            self.proc.wait(timeout=30)
+        self.log.close()

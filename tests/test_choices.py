@@ -25,6 +25,7 @@ def _registries():
         "METRICS": tuple(METRICS),
         "BASELINES": tuple(BASELINES),
         "BAD_IMAGE_POLICIES": tuple(encoder.BAD_IMAGE_POLICIES),
+        "CONTRAST_MODES": tuple(config.SCHEMA["sequence"]["contrast"].choices),
     }
 
 

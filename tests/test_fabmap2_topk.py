@@ -2,9 +2,12 @@
 
 ``top_k(method="pruned")`` and ``search_pruned`` must return exactly the exhaustive top k
 (ids; scores with the exhaustive bits), on random and Zipf data, tiny maps, ties, empty
-queries, after online adds, ``update_place`` and save/load; the normaliser and posterior
-intervals must contain the exhaustive values, and the acceptance decision must be the
-exhaustive one (falling back when the bounds straddle the threshold).
+queries, after online adds, ``update_place`` and save/load, for any window size (places at
+window edges, maps not a multiple of the window) and seeding budget; the normaliser and
+posterior intervals must contain the exhaustive values, and the acceptance decision must be
+the exhaustive one (falling back when the bounds straddle the threshold). The index keeps
+what the windows rely on: posting lists sorted by place id (``update_place`` inserts in
+order) and one-byte upper bounds of the defaults.
 """
 import numpy as np
 import pytest
@@ -12,6 +15,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from scipy.special import logsumexp
 
+import fabplace.fabmap2 as fabmap2_module
 from fabplace.fabmap2 import FabMap2
 
 from helpers import random_tree
@@ -253,3 +257,184 @@ def test_search_pruned_validation(kwargs, match):
         fm.search_pruned(Z[0], **kwargs)
     with pytest.raises(ValueError):
         fm.search_pruned(np.full(11, 1, dtype=np.uint8))  # wrong length
+
+
+# ----------------------------------------------------------------- windows and index layout
+def lists_sorted(fm):
+    """Every posting list strictly increasing in place id (numpy, list by list)."""
+    ix = fm._index
+    return all(np.all(np.diff(ix.pool[ix.start[q]: ix.start[q] + ix.count[q]]) > 0)
+               for q in range(fm.n_words))
+
+
+def codes_bound_defaults(fm):
+    """The one-byte codes are upper bounds of the defaults (255: none)."""
+    ix = fm._index
+    n = fm.n_places
+    code = ix.dcode[:n].astype(np.float64)
+    ub = ix.dq_lo + code * ix.dq_step
+    d = ix.defaults[:n]
+    ok = (ix.dcode[:n] == 255) | (d <= ub + 1e-12 * (1.0 + np.abs(d)))
+    return bool(np.all(ok))
+
+
+@settings(**SETTINGS)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 400), window=st.integers(1, 300),
+       seed_budget=st.sampled_from([0, 1, 32, 10_000]), k=st.integers(1, 12),
+       zipf=st.booleans(), dup=st.booleans())
+def test_any_window_and_seed_budget(seed, n, window, seed_budget, k, zipf, dup):
+    """Windows of any size (1 place, not dividing n, larger than the map) and any seeding."""
+    V = 30
+    fm, Z, rng = _map(seed, V, n, zipf=zipf, dup=dup)
+    fm._index.prune_window = window
+    fm._index.prune_seed = seed_budget
+    for _ in range(3):
+        z = _query(Z, rng, V)
+        assert_same_top_k(fm, z, k)
+        res = fm.search_pruned(z, k)
+        _, _, lse = fm.search(z, k)
+        lo, hi = res.log_normaliser
+        assert lo <= lse + 1e-9 and lse - 1e-9 <= hi
+        assert res.stats["places_scored"] + res.stats["places_pruned"] == fm.n_places
+
+
+@pytest.mark.parametrize("window", [64, 100, 1000])
+def test_best_places_at_window_edges(window):
+    """Revisits of the places on either side of each window boundary (the windows double
+    from window // 32 up to window, so boundaries are computed the same way) and of the
+    last place, on a map that is not a multiple of the window."""
+    V, n = 80, 2 * window + 37
+    fm, Z, rng = _map(5, V, n, zipf=True)
+    ix = fm._index
+    ix.prune_window = window
+    edges, lo, size = [], 0, max(1, window // fabmap2_module._FIRST_WINDOW_DIV)
+    while lo < n:
+        edges += [lo - 1, lo]
+        lo += size
+        size = min(window, 2 * size)
+    edges = sorted({i for i in edges + [n - 1] if 0 <= i < n})
+    for i in edges:
+        z = Z[i].copy()  # an exact revisit: place i (or an identical one) wins
+        ids = assert_same_top_k(fm, z, 3)
+        assert numpy_scores(fm, z)[ids[0]] == pytest.approx(numpy_scores(fm, z)[i], abs=1e-9)
+
+
+def test_update_place_keeps_lists_sorted():
+    V = 40
+    fm, Z, rng = _map(21, V, 1500, zipf=True)
+    assert lists_sorted(fm)
+    for step in range(300):
+        i = int(rng.integers(0, fm.n_places))
+        fm.update_place(i, (rng.random(V) < 0.3).astype(np.uint8))
+        if step % 50 == 0:
+            fm.add_trusted(fm.check_observation(_query(Z, rng, V))[0])
+    assert lists_sorted(fm)
+    fm._index.prune_window = 97
+    for _ in range(10):
+        assert_same_top_k(fm, _query(Z, rng, V), 5)
+    fm.compact()
+    assert lists_sorted(fm)
+    # the postings are exactly the binary models' (nothing lost or doubled by the insertion)
+    Lz = fm.place_models()
+    ix = fm._index
+    for q in range(V):
+        np.testing.assert_array_equal(ix.pool[ix.start[q]: ix.start[q] + ix.count[q]],
+                                      np.flatnonzero(Lz[:, q]))
+
+
+def test_update_place_grows_full_lists_in_order():
+    """Insertions into full segments (which move within the pool) keep the order too."""
+    V = 12
+    fm, Z, rng = _map(22, V, 40)
+    fm.compact()  # tight segments: the next insertions move them
+    for i in rng.permutation(40)[:25]:
+        fm.update_place(int(i), np.ones(V, dtype=np.uint8))
+    assert lists_sorted(fm)
+    ix = fm._index
+    Lz = fm.place_models()
+    for q in range(V):
+        np.testing.assert_array_equal(ix.pool[ix.start[q]: ix.start[q] + ix.count[q]],
+                                      np.flatnonzero(Lz[:, q]))
+    for _ in range(5):
+        assert_same_top_k(fm, _query(Z, rng, V), 4)
+
+
+def test_default_codes_stay_upper_bounds(tmp_path):
+    """After batch adds, online adds, updates (which raise defaults), rebuilds and a load."""
+    V = 50
+    fm, Z, rng = _map(23, V, 600, zipf=True)
+    assert codes_bound_defaults(fm)
+    fm._index._maybe_rebuild(force=True)  # sets the codes' scale from the defaults
+    assert fm._index.dq_step > 0 and codes_bound_defaults(fm)
+    assert np.count_nonzero(fm._index.dcode[: fm.n_places] == 255) == 0
+    for step in range(400):
+        z = _query(Z, rng, V)
+        if step % 3 == 0:
+            fm.add_trusted(fm.check_observation(np.zeros(V, dtype=np.uint8))[0])  # default 0
+        elif step % 3 == 1:
+            fm.add(z)
+        else:
+            fm.update_place(int(rng.integers(0, fm.n_places)), z)
+    assert codes_bound_defaults(fm)
+    for _ in range(10):
+        assert_same_top_k(fm, _query(Z, rng, V), 6)
+    back = FabMap2.load(fm.save(tmp_path / "m.npz"))
+    assert codes_bound_defaults(back)
+    for _ in range(5):
+        z = _query(Z, rng, V)
+        np.testing.assert_array_equal(back.top_k(z, 6, method="pruned")[0],
+                                      fm.top_k(z, 6, method="exact")[0])
+
+
+@settings(**SETTINGS)
+@given(d=st.lists(st.floats(-1e3, 1e3), min_size=1, max_size=50),
+       lo=st.floats(-1e3, 1e3), step=st.floats(1e-3, 10.0))
+def test_default_code_is_an_upper_bound(d, lo, step):
+    d = np.asarray(d, dtype=np.float64)
+    codes = fabmap2_module._default_codes(d, lo, step)
+    one = np.array([fabmap2_module._default_code(float(x), lo, step) for x in d])
+    np.testing.assert_array_equal(codes, one)  # the online path gives the same codes
+    bounded = codes != 255
+    assert np.all(d[bounded] <= lo + codes[bounded] * step + 1e-9 * (1 + np.abs(d[bounded])))
+    # 255 only where 254 steps do not reach
+    assert np.all(d[~bounded] > lo + 254 * step - 1e-9 * (1 + np.abs(d[~bounded])))
+
+
+def test_dense_and_sparse_summation_orders():
+    """The exhaustive path sums in another order on its dense branch (>= 4096 places and a
+    query visiting >= n / 2 postings); the pruned scores have its bits either way."""
+    V, n = 60, 5000
+    # naive Bayes: a query visits only its own words' lists (no children terms)
+    fm, Z, rng = _map(24, V, n, zipf=True, model="naive_bayes")
+    ix = fm._index
+    counts = ix.count[:V]
+    common = int(np.argmax(counts))
+    rare = np.argsort(counts)[:3]
+    dense_q = np.zeros(V, dtype=np.uint8)
+    dense_q[[common]] = 1
+    sparse_q = np.zeros(V, dtype=np.uint8)
+    sparse_q[rare] = 1
+    assert fm.query_stats(dense_q)["postings_visited"] >= n // 2
+    assert fm.query_stats(sparse_q)["postings_visited"] < n // 2
+    for z in (dense_q, sparse_q, Z[7], Z[4999]):
+        for window in (512, 4096, 1 << 20):
+            ix.prune_window = window
+            assert_same_top_k(fm, z, 10)
+
+
+def test_pruning_skips_most_postings_on_a_large_zipf_map():
+    """The windows pay: far fewer postings than the exhaustive path, few exact scores."""
+    V, n = 300, 40_000
+    fm, Z, rng = _map(25, V, n, zipf=True)
+    visited, total, scored = [], [], []
+    for _ in range(6):
+        z = Z[int(rng.integers(0, n))] & (rng.random(V) < 0.6).astype(np.uint8)
+        res = fm.search_pruned(z, 10)
+        ids, sc, _ = fm.search(z, 10)
+        np.testing.assert_array_equal(res.places, ids)
+        np.testing.assert_array_equal(res.scores, sc)
+        visited.append(res.stats["postings_visited"])
+        total.append(res.stats["postings_visited"] + res.stats["postings_skipped"])
+        scored.append(res.stats["places_scored"])
+    assert np.median(np.asarray(visited) / np.asarray(total)) < 0.5
+    assert np.median(scored) < n / 20

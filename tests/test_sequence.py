@@ -167,14 +167,14 @@ def test_future_rows_never_change_past_scores(L):
 
 
 @pytest.mark.parametrize("L", [1, 3, 6])
-@pytest.mark.parametrize("window", [None, 3])
-def test_matcher_online_equals_offline(L, window):
+@pytest.mark.parametrize("window, mode", [(None, "blend"), (3, "local"), (3, "blend")])
+def test_matcher_online_equals_offline(L, window, mode):
     n, m = 14, 15
     ll = _random_ll(n, m, seed=L)
     vels = default_velocities(reverse=True)
-    offline, _ = sequence_scores(contrast_normalize(ll[:, 1:], window=window), L, vels)
+    offline, _ = sequence_scores(contrast_normalize(ll[:, 1:], window=window, mode=mode), L, vels)
     assert np.all(np.abs(offline).max(axis=1) > 0.1)  # real scores, not a zero matrix
-    sm = SequenceMatcher(L, velocities=vels, contrast_window=window)
+    sm = SequenceMatcher(L, velocities=vels, contrast_window=window, contrast=mode)
     outputs, scores = [], []
     for i in range(n):
         out = sm.push(ll[i])
@@ -192,16 +192,17 @@ def test_matcher_online_equals_offline(L, window):
     for a, b in zip(scores, kept_sc):
         np.testing.assert_array_equal(a, b)
     # and a fresh matcher fed only the prefix agrees with what was answered
-    sm2 = SequenceMatcher(L, velocities=vels, contrast_window=window)
+    sm2 = SequenceMatcher(L, velocities=vels, contrast_window=window, contrast=mode)
     for i in range(n):
         np.testing.assert_array_equal(sm2.push(ll[i]), kept_out[i])
 
 
 def test_matcher_log_likelihood_row_built_independently():
-    """Columns 1.. = Seq * K * median spread / T; column 0 = mean new-place z * same scale."""
+    """Columns 1.. = Seq * K * median spread / T; column 0 = mean new-place z * same scale
+    (whole-row z-scores; the blend's new-place term: test_length_one_is_single_frame_score)."""
     L, n, m, T = 4, 9, 11, 2.5
     ll = _random_ll(n, m, seed=3)
-    sm = SequenceMatcher(L, temperature=T)
+    sm = SequenceMatcher(L, temperature=T, contrast_window=None)
     for i in range(n):
         out = sm.push(ll[i])
         rows = ll[max(0, i - L + 1) : i + 1]
@@ -241,12 +242,26 @@ def test_length_one_is_single_frame_score():
     np.testing.assert_array_equal(vel, default_velocities(reverse=True)[0])
     for i in range(S.shape[0]):
         np.testing.assert_allclose(score[i], _brute_zscore(S[i]), rtol=1e-12, atol=1e-12)
-    # the online matcher too
-    sm = SequenceMatcher(1)
+    # the online matcher too, with the whole-row z-score and with the default blend
+    sm = SequenceMatcher(1, contrast_window=None)
     ll = np.c_[rng.normal(size=10), S]
     for i in range(10):
         sm.push(ll[i])
         np.testing.assert_allclose(sm.last_score_, _brute_zscore(S[i]), rtol=1e-12, atol=1e-12)
+    sm = SequenceMatcher(1)
+    for i in range(10):
+        out = sm.push(ll[i])
+        np.testing.assert_allclose(sm.last_score_, contrast_normalize(S[i:i + 1], window=10, mode="blend")[0],
+                                   rtol=1e-12, atol=1e-12)
+        # the new place goes through the blend's affine map with a local term of 0
+        ok = np.isfinite(S[i])
+        zr, zl = _brute_zscore(S[i]), _brute_local_zscore(S[i], 10)
+        both = (zr + zl)[ok]
+        z_new = (ll[i, 0] - S[i, ok].mean()) / S[i, ok].std()
+        z_new_blend = (z_new - both.mean()) / both.std()
+        # sequence_log_likelihood puts score - new-place term on the log-likelihood scale
+        ratio = (out[1:][ok] - out[0]) / (sm.last_score_[ok] - z_new_blend)
+        np.testing.assert_allclose(ratio, ratio[0], rtol=1e-9)
 
 
 # ----------------------------------------------------------------------------- 4. recovery
@@ -309,6 +324,34 @@ def test_contrast_normalize_rows():
 
 
 @pytest.mark.parametrize("window", [1, 3, 7, 40])
+def test_contrast_blend_matches_brute_force(window):
+    """blend = the whole-row z-score of (row z-score + local z-score), over the finite entries."""
+    rng = np.random.default_rng(100 + window)
+    S = rng.normal(-300.0, 4.0, size=(5, 23))
+    S[1, [0, 7, 8]] = -np.inf
+    S[2, :9] += np.linspace(0, 30, 9)  # a drift along the map: what the local part removes
+    S[3] = 2.0  # constant
+    Z = contrast_normalize(S, window=window, mode="blend")
+    assert Z.shape == S.shape and np.all(np.isfinite(Z))
+    for i, row in enumerate(S):
+        ok = np.isfinite(row)
+        if i == 3:
+            np.testing.assert_array_equal(Z[i], 0.0)
+            continue
+        both = np.where(ok, _brute_zscore(row) + _brute_local_zscore(row, window), np.nan)
+        np.testing.assert_allclose(Z[i], _brute_zscore(both), rtol=1e-7, atol=1e-7)
+        assert Z[i, ok].std() == pytest.approx(1.0, rel=1e-9)  # the posterior's scale is kept
+        np.testing.assert_array_equal(Z[i, ~ok], 0.0)
+    if 2 * window + 1 < S.shape[1]:  # it differs from both of its parts (a drifting row)
+        assert not np.allclose(Z[2], contrast_normalize(S[2:3])[0])
+        assert not np.allclose(Z[2], contrast_normalize(S[2:3], window=window)[0])
+    else:  # a window over the whole row: local = row, and the blend is the row z-score
+        np.testing.assert_allclose(Z, contrast_normalize(S), rtol=1e-9, atol=1e-9)
+    with pytest.raises(ValueError, match="mode"):
+        contrast_normalize(S, window=window, mode="global")
+
+
+@pytest.mark.parametrize("window", [1, 3, 7, 40])
 def test_contrast_normalize_window_matches_brute_force(window):
     rng = np.random.default_rng(window)
     S = rng.normal(5.0, 3.0, size=(6, 25))
@@ -346,7 +389,7 @@ def test_matcher_growing_map_matches_padded_offline():
     vels = default_velocities(reverse=True)
     m = sizes[-1]
     Zpad = np.zeros((n, m))
-    sm = SequenceMatcher(L, velocities=vels)
+    sm = SequenceMatcher(L, velocities=vels, contrast_window=None)
     for i, s in enumerate(sizes):
         row = np.r_[rng.normal(-30, 3), rng.normal(-30, 3, size=s)]
         Zpad[i, :s] = _brute_zscore(row[1:])

@@ -6,109 +6,34 @@ lost across ``kill -9``, a 4xx with a one-line reason for every bad request (and
 still up), the bearer token, and the one-line hint when the ``[serve]`` extra is missing.
 
 Bounded everywhere: every HTTP call has a timeout, readiness is a bounded poll, every
-server is SIGKILLed in the fixture's finalizer.
+server is SIGKILLed in the finalizer of the `start_server` fixture (conftest.py, over
+helpers.ServiceServer).
 """
 from __future__ import annotations
 
 import csv
 import importlib.util
-import os
 import random
 import re
 import shutil
-import signal
-import socket
 import sqlite3
-import subprocess
-import sys
 import threading
-import time
 from pathlib import Path
 
 import pytest
 
 from fabplace.cli import main
+from helpers import needs_serve  # the server fixture `start_server` is in conftest.py
 
 DEMO = Path(__file__).resolve().parents[1] / "fabplace" / "data" / "demo" / "images"
 N_FRAMES = 20
 WINDOW = 3  # small: places join the map early, so 20 frames give real comparisons
 SETTINGS = {"set": [f"loop_closure.window={WINDOW}"]}
-HTTP_TIMEOUT = 60.0  # seconds per request (a loaded 2-core machine; encoding is ~0.1 s)
-START_TIMEOUT = 90.0  # seconds for a server to answer /health
-
-_MISSING = [m for m in ("fastapi", "uvicorn", "httpx") if importlib.util.find_spec(m) is None]
-needs_serve = pytest.mark.skipif(bool(_MISSING), reason=f"needs the [serve] extra (pip install "
-                                 f"'fabplace[serve]'); missing: {', '.join(_MISSING)}")
 DECISION = ("frame", "accepted", "best_frame", "probability", "new_place_probability")
 
 
 def _frames() -> list[Path]:
     return sorted(DEMO.glob("*.png"))[:N_FRAMES]
-
-
-def _free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-class Server:
-    """One ``python -m fabplace serve`` subprocess on 127.0.0.1."""
-
-    def __init__(self, data: Path, *args: str, env: dict | None = None):
-        import httpx
-
-        self.port = _free_port()
-        self.url = f"http://127.0.0.1:{self.port}"
-        self.log = open(data.parent / f"server-{self.port}.log", "w+")
-        self.proc = subprocess.Popen(
-            [sys.executable, "-m", "fabplace", "serve", "--port", str(self.port), "--data", str(data), *args],
-            stdout=self.log, stderr=subprocess.STDOUT, env={**os.environ, **(env or {})})
-        self.headers = {}
-        deadline = time.monotonic() + START_TIMEOUT
-        while True:
-            if self.proc.poll() is not None:
-                self.log.seek(0)
-                pytest.fail(f"the server exited with {self.proc.returncode}: {self.log.read()[-2000:]}")
-            try:
-                # any answer (even 401) means it is listening
-                httpx.get(f"{self.url}/health", timeout=2.0)
-                return
-            except httpx.TransportError:
-                if time.monotonic() > deadline:
-                    self.kill()
-                    pytest.fail(f"the server did not answer within {START_TIMEOUT} s")
-                time.sleep(0.2)
-
-    def request(self, method: str, path: str, **kw):
-        import httpx
-
-        headers = {**self.headers, **kw.pop("headers", {})}
-        return httpx.request(method, f"{self.url}{path}", headers=headers, timeout=HTTP_TIMEOUT, **kw)
-
-    def post_image(self, path: str, image: Path, content_type: str = "image/png"):
-        return self.request("POST", path, content=image.read_bytes(), headers={"Content-Type": content_type})
-
-    def kill(self) -> None:
-        if self.proc.poll() is None:
-            self.proc.send_signal(signal.SIGKILL)
-            self.proc.wait(timeout=30)
-        self.log.close()
-
-
-@pytest.fixture
-def start_server(tmp_path):
-    """Factory: ``start_server(data, *args, env=...)``; every server is killed afterwards."""
-    started: list[Server] = []
-
-    def start(data: Path | None = None, *args: str, env: dict | None = None) -> Server:
-        s = Server(data or tmp_path / "data", *args, env=env)
-        started.append(s)
-        return s
-
-    yield start
-    for s in started:
-        s.kill()
 
 
 @pytest.fixture(scope="module")

@@ -45,7 +45,7 @@ def add_common(p):
 def add_models(p, *, train=True):
     p.add_argument("--models", metavar="DIR", help="folder with NAME.encoder.npz, NAME.tree.npz, NAME.train.npz "
                    "(default: the shipped vocab/)")
-    p.add_argument("--models-name", default="default", metavar="NAME", help="file stem in --models (default: default)")
+    p.add_argument("--models-name", default="default", metavar="NAME", help="file stem in --models (default: default; shipped: default, bow, orb)")
     if train:
         p.add_argument("--train", nargs="+", metavar="DIR", help="train vocabulary and tree on these image "
                        "folders / datasets first instead of using --models")

@@ -136,6 +136,7 @@ def build_detector(fabmap: FabMap, config: dict, *, verification_store=None) -> 
         sequence_velocities=sequence_velocities(config),
         sequence_temperature=float(seq["temperature"]),
         sequence_contrast_window=seq["contrast_window"],
+        sequence_contrast=seq["contrast"],
         verification_store=verification_store,
     )
 
@@ -534,7 +535,7 @@ def rescore_traverse(
     if int(seq["length"]) > 0:
         matcher = SequenceMatcher(int(seq["length"]), velocities=sequence_velocities(config),
                                   temperature=float(seq["temperature"]),
-                                  contrast_window=seq["contrast_window"])
+                                  contrast_window=seq["contrast_window"], contrast=seq["contrast"])
         ll = np.vstack([matcher.push(row) for row in ll]) if len(ll) else ll
     return ll
 

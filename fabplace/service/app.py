@@ -10,9 +10,11 @@ Endpoints (every answer is JSON; every error is ``{"error": "one line"}`` with a
 - ``GET /maps``: ``{"maps": [names]}``.
 - ``PUT /maps/{name}``: create (201) or open (200) a map; optional JSON body
   ``{"models": DIR, "models_name": NAME, "set": ["section.key=value", ...]}``.
-- ``GET /maps/{name}``: ``n_frames``, ``n_places``, settings.
-- ``POST /maps/{name}/frames``: body = the image file (``image/png`` / ``image/jpeg``);
-  inserts it and answers the decision once it is durable.
+- ``GET /maps/{name}``: ``n_frames``, ``n_places``, settings, and ``inputs`` (what a frame
+  may be posted as on this map).
+- ``POST /maps/{name}/frames``: body = the image file (``image/png`` / ``image/jpeg``), or
+  ``application/json`` with the frame's keypoints and descriptors or its observation vector
+  (:mod:`~fabplace.service.inputs`); inserts it and answers the decision once it is durable.
 - ``POST /maps/{name}/query``: the same answer, without inserting.
 - ``GET /maps/{name}/frames/{frame}``: the answer given when that frame was inserted.
 """

@@ -14,7 +14,7 @@ class ServiceError(FabplaceError):
 
 
 class BadRequest(ServiceError, ValueError):
-    """Malformed request: bad JSON, bad map name, undecodable image (400)."""
+    """Malformed request: bad JSON, bad map name, undecodable image, malformed JSON frame (400)."""
 
     status = 400
 
@@ -35,7 +35,8 @@ class NotFound(ServiceError, KeyError):
 
 
 class Conflict(ServiceError):
-    """The request disagrees with the map's stored settings (409)."""
+    """The request disagrees with the map's stored settings, e.g. other settings for an existing
+    map, or a JSON frame of a kind the map's models or settings cannot use (409)."""
 
     status = 409
 
@@ -47,7 +48,7 @@ class PayloadTooLarge(ServiceError):
 
 
 class UnsupportedMediaType(ServiceError):
-    """A frame body that is neither ``image/png`` nor ``image/jpeg`` (415)."""
+    """A frame body that is not ``image/png``, ``image/jpeg`` or ``application/json`` (415)."""
 
     status = 415
 

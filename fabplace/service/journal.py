@@ -3,9 +3,11 @@
 One SQLite file per map (``DATA/<name>/journal.sqlite``) in WAL mode with
 ``synchronous=FULL``: a frame's row is on disk (fsynced) when :meth:`Journal.append`
 returns, so the service acknowledges a frame only after it is durable. The journal holds
-the frames' raw image bytes (exact: replaying them through a fresh detector gives the same
-state as the uninterrupted run) and the answer given for each frame (to serve it again,
-and to check the replay). SQLite is in the standard library and recovers its own WAL after
+each frame's record (exact: replaying the records through a fresh detector gives the same
+state as the uninterrupted run) and the answer given for it (to serve it again, and to check
+the replay). A record is the image file's bytes as received, or, for a frame posted as JSON,
+its observation bits and posted keypoints and descriptors
+(:func:`fabplace.service.inputs.pack_record`). SQLite is in the standard library and recovers its own WAL after
 a crash, so no home-made log format is needed.
 """
 from __future__ import annotations
@@ -24,8 +26,12 @@ logger = logging.getLogger(__name__)
 
 __all__ = ["Journal", "JOURNAL_VERSION"]
 
-#: Bumped when the tables change; a newer journal is refused, not misread.
-JOURNAL_VERSION = 1
+#: Bumped when the tables or the record types change; a newer journal is refused, not misread.
+#: 1: image records only; 2: also the records of JSON frames (features, observations).
+JOURNAL_VERSION = 2
+#: The record types a version-1 journal may hold; appending any other marks the file version 2,
+#: so that an older fabplace refuses it instead of failing on the record.
+_V1_RECORD_TYPES = frozenset({"image/png", "image/jpeg"})
 
 _SCHEMA = """
 CREATE TABLE IF NOT EXISTS meta (key TEXT PRIMARY KEY, value TEXT NOT NULL);
@@ -70,9 +76,11 @@ class Journal:
         version = self.get_meta("journal_version")
         if version is None:
             self.set_meta("journal_version", JOURNAL_VERSION)
+            version = JOURNAL_VERSION
         elif int(version) > JOURNAL_VERSION:
             raise FormatError(f"{self.path}: journal version {version} is newer than this fabplace "
                               f"reads ({JOURNAL_VERSION}); upgrade fabplace")
+        self.version = int(version)
 
     # ------------------------------------------------------------------------------ meta
     def get_meta(self, key: str) -> Any:
@@ -97,9 +105,9 @@ class Journal:
         frame : int
             Its index in the map: ``len(self)``.
         content_type : str
-            ``image/png`` or ``image/jpeg``.
+            The record type: ``image/png`` or ``image/jpeg``, or a JSON frame's record type.
         data : bytes
-            The image file as received.
+            The image file as received, or the JSON frame's packed record.
         result : dict
             The JSON answer given for it.
 
@@ -108,6 +116,10 @@ class Journal:
         sqlite3.Error
             The write failed (disk full, I/O error); nothing was recorded.
         """
+        if content_type not in _V1_RECORD_TYPES and self.version < 2:
+            # before the row: a crash in between leaves a version-2 mark and no such row (harmless)
+            self.set_meta("journal_version", 2)
+            self.version = 2
         # autocommit mode: one INSERT is one transaction, fsynced (synchronous=FULL) on return
         self._db.execute("INSERT INTO frames (frame, content_type, data, result, received) VALUES (?, ?, ?, ?, ?)",
                          (int(frame), content_type, sqlite3.Binary(data), json.dumps(result, sort_keys=True),

@@ -6,7 +6,10 @@ A map is processed exactly as ``fabplace run`` processes an image folder: the mo
 and the detector of :func:`~fabplace.evaluation.protocol.build_detector`, both from the
 default configuration plus the map's ``--set``-style overrides, and each frame encoded by
 :func:`~fabplace.evaluation.protocol.encode_frames`. So a map fed the frames of a folder
-answers, frame by frame, what ``fabplace run`` writes to ``detections.csv``.
+answers, frame by frame, what ``fabplace run`` writes to ``detections.csv``. A frame posted as
+JSON (:mod:`~fabplace.service.inputs`) skips the image: its features are quantised by the same
+encoder (``encode_features``) and verified with the posted keypoints, or its observation
+vector goes to the detector as it is.
 
 Policy
 ------
@@ -37,22 +40,29 @@ import sqlite3
 import tempfile
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from ..exceptions import FabplaceError, FormatError, ImageError
 from .errors import BadRequest, Conflict, NotFound, ServiceError, Unavailable, UnsupportedMediaType
+from .inputs import JSON_TYPE, RECORD_TYPES, FrameInputs, pack_record, parse_json_frame, unpack_record
 from .journal import Journal
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ServiceMap", "MapRegistry", "MAP_NAME_PATTERN", "IMAGE_TYPES", "result_to_json"]
+__all__ = ["ServiceMap", "MapRegistry", "MAP_NAME_PATTERN", "IMAGE_TYPES", "FRAME_TYPES", "result_to_json"]
 
 #: Map names: letters, digits, ``.``, ``_``, ``-``; they are folder names under DATA.
 MAP_NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]{0,63}$")
 
-#: Accepted frame content types -> (file suffix, leading magic bytes).
+#: Accepted image content types -> (file suffix, leading magic bytes).
 IMAGE_TYPES = {"image/png": (".png", b"\x89PNG\r\n\x1a\n"), "image/jpeg": (".jpg", b"\xff\xd8\xff")}
+#: Every content type a frame may be posted with (JSON: features or an observation, see
+#: :mod:`fabplace.service.inputs`).
+FRAME_TYPES = (*IMAGE_TYPES, JSON_TYPE)
 
 JOURNAL_NAME = "journal.sqlite"
 SNAPSHOT_NAME = "snapshot.npz"
@@ -159,6 +169,9 @@ class _Pipeline:
         self.features = bool(cfg["loop_closure"]["geometric_verification"])
         self.descriptor = build_descriptor(cfg, "sequence")
         self.detector = build_detector(self.new_fabmap(), cfg)
+        self.inputs = FrameInputs.from_encoder(
+            models.encoder, verification=self.features,
+            fused_descriptor=None if self.descriptor is None else str(cfg["descriptor"]["name"]))
         fp = run_fingerprint([], models, cfg)
         self.fingerprint = {"models": fp["models"], "config": fp["config"]}
 
@@ -174,6 +187,27 @@ class _Pipeline:
 
         return next(iter(encode_frames(self.models.encoder, [path], descriptor=self.descriptor,
                                        features=self.features, on_bad_image="error")))
+
+
+@dataclass(frozen=True, eq=False)
+class _Frame:
+    """One frame ready for the detector, and what the journal keeps of it.
+
+    ``features`` is what the detector is given (None when the map does not verify);
+    ``posted`` the features a client posted (journaled even when not verified against).
+    ``record`` is the journal's ``(content type, bytes)`` when known already (an image as
+    received, a replayed record); a JSON frame's is packed on demand.
+    """
+
+    kind: str
+    bits: np.ndarray
+    features: Any
+    descriptor: np.ndarray | None
+    record: tuple[str, bytes] | None = None
+    posted: Any = None
+
+    def journal_record(self) -> tuple[str, bytes]:
+        return self.record if self.record is not None else pack_record(self.bits, self.posted)
 
 
 class ServiceMap:
@@ -284,8 +318,11 @@ class ServiceMap:
         for frame, content_type, data, stored in self.journal.frames():
             if frame < start:
                 continue
-            r = self._process(content_type, data, frame)
-            mine = result_to_json(r)
+            try:
+                prepared = self._prepare(content_type, data)
+            except (ServiceError, FormatError) as exc:
+                raise FormatError(f"{self.journal.path}: frame {frame} cannot be replayed ({exc})") from exc
+            mine = result_to_json(self._process(prepared, frame))
             if any(mine[k] != stored.get(k) for k in _DECISION_FIELDS):
                 mismatched += 1
                 logger.warning("map %s: replayed frame %d answers %s, the journal says %s", self.name, frame,
@@ -312,20 +349,49 @@ class ServiceMap:
         finally:
             Path(tmp).unlink(missing_ok=True)
 
-    def _process(self, content_type: str, data: bytes, frame: int, *, detector=None):
-        bits, feats, desc = self._encode(content_type, data)
+    def _prepare(self, content_type: str, data: bytes) -> _Frame:
+        """What the detector needs for a frame: from an image, a JSON body, or a journal record.
+
+        Raises
+        ------
+        BadRequest
+            An undecodable image or a malformed JSON frame.
+        Conflict
+            A JSON frame this map cannot use (:meth:`FrameInputs.refusal`).
+        FormatError
+            An unreadable journal record.
+        """
+        verify = self._pipeline.features
+        if content_type in IMAGE_TYPES:
+            bits, feats, desc = self._encode(content_type, data)
+            return _Frame("image", bits, feats, desc, record=(content_type, data))
+        if content_type in RECORD_TYPES:  # a JSON frame, replayed from the journal
+            bits, posted = unpack_record(content_type, data)
+            kind = "observation" if posted is None else "features"
+            return _Frame(kind, bits, posted if verify else None, None, record=(content_type, data))
+        posted = parse_json_frame(data, self._pipeline.inputs)
+        if posted.kind == "features":
+            # quantised by the map's encoder, as the features of a posted image are
+            bits = self._pipeline.models.encoder.encode_features(posted.features).bits
+        else:
+            bits = posted.observation
+        return _Frame(posted.kind, bits, posted.features if verify else None, None, posted=posted.features)
+
+    def _process(self, prepared: _Frame, frame: int, *, detector=None):
         det = self._pipeline.detector if detector is None else detector
-        return det.process(bits, features=feats, descriptor=desc, frame_id=frame)
+        return det.process(prepared.bits, features=prepared.features, descriptor=prepared.descriptor,
+                           frame_id=frame)
 
     @staticmethod
     def check_frame(content_type: str | None, data: bytes) -> str:
         """The bare media type of a frame request, or the 4xx error it deserves."""
         media = (content_type or "").split(";")[0].strip().lower()
-        if media not in IMAGE_TYPES:
-            raise UnsupportedMediaType(f"Content-Type must be one of {sorted(IMAGE_TYPES)}, got {media or 'none'!r}")
+        if media not in FRAME_TYPES:
+            raise UnsupportedMediaType(f"Content-Type must be one of {sorted(FRAME_TYPES)}, got {media or 'none'!r}")
         if not data:
-            raise BadRequest("empty body: send the image file's bytes")
-        if not data.startswith(IMAGE_TYPES[media][1]):
+            what = "the JSON frame" if media == JSON_TYPE else "the image file's bytes"
+            raise BadRequest(f"empty body: send {what}")
+        if media in IMAGE_TYPES and not data.startswith(IMAGE_TYPES[media][1]):
             raise BadRequest(f"the body is not a {media.split('/')[1].upper()} file (Content-Type {media})")
         return media
 
@@ -340,23 +406,26 @@ class ServiceMap:
         Parameters
         ----------
         content_type : str
-            ``image/png`` or ``image/jpeg``.
+            ``image/png`` or ``image/jpeg`` (the image file), or ``application/json``
+            (features or an observation vector, :mod:`fabplace.service.inputs`).
         data : bytes
-            The image file.
+            The body.
 
         Returns
         -------
         dict
-            :func:`result_to_json` plus ``inserted: true`` and ``inference_ms``.
+            :func:`result_to_json` plus ``input`` (``"image"``, ``"features"`` or
+            ``"observation"``), ``inserted: true`` and ``inference_ms``.
         """
         media = self.check_frame(content_type, data)
         with self.lock:
             self._check_usable()
             frame = self.n_frames
-            r = self._process(media, data, frame)
-            out = result_to_json(r)
+            prepared = self._prepare(media, data)
+            r = self._process(prepared, frame)
+            out = {**result_to_json(r), "input": prepared.kind}
             try:
-                self.journal.append(frame, media, data, out)
+                self.journal.append(frame, *prepared.journal_record(), out)
             except sqlite3.Error as exc:
                 # the detector is now ahead of the journal: refuse everything until a restart
                 # replays the journal (which holds every acknowledged frame, and not this one)
@@ -377,6 +446,7 @@ class ServiceMap:
         media = self.check_frame(content_type, data)
         with self.lock:
             self._check_usable()
+            prepared = self._prepare(media, data)
             det = self._pipeline.detector
             # frames leaving the window join the map now, as the next insert would do: the
             # copy then adds nothing to the shared map
@@ -384,8 +454,8 @@ class ServiceMap:
             memo = {id(det.fabmap): det.fabmap}
             if det.verification_store is not None:
                 memo[id(det.verification_store)] = det.verification_store
-            r = self._process(media, data, self.n_frames, detector=copy.deepcopy(det, memo))
-        return {**result_to_json(r), "inserted": False, "inference_ms": float(r.inference_ms)}
+            r = self._process(prepared, self.n_frames, detector=copy.deepcopy(det, memo))
+        return {**result_to_json(r), "input": prepared.kind, "inserted": False, "inference_ms": float(r.inference_ms)}
 
     def frame_result(self, frame: int) -> dict[str, Any]:
         """The answer given when ``frame`` was inserted (from the journal)."""
@@ -396,7 +466,8 @@ class ServiceMap:
         return out
 
     def info(self) -> dict[str, Any]:
-        """``name``, ``n_frames``, ``n_places``, ``settings``, ``variant``, ``window``, ``models``."""
+        """``name``, ``n_frames``, ``n_places``, ``settings``, ``variant``, ``window``, ``models``,
+        and ``inputs`` (what a frame may be posted as: :meth:`FrameInputs.describe`)."""
         with self.lock:
             det = self._pipeline.detector
             cfg = self._pipeline.config
@@ -404,7 +475,8 @@ class ServiceMap:
                     "variant": cfg["fabmap"].get("variant", "fabmap1"), "window": int(det.window),
                     "geometric_verification": bool(det.geometric_verification),
                     "threshold": float(det.threshold), "models": self._pipeline.models.source,
-                    "settings": self.settings, "available": self._broken is None}
+                    "settings": self.settings, "available": self._broken is None,
+                    "inputs": self._pipeline.inputs.describe()}
 
     def close(self) -> None:
         with self.lock:

@@ -34,7 +34,8 @@ def add_parser(sub) -> None:
         "run", help="online loop closure over an image folder, a video or a ROS bag, or batch FAB-MAP "
                     "on observation matrices",
         description="Images: process them in sorted-name order as one online sequence (detections.csv, "
-                    "map.npz); a video file or a ROS 1 / ROS 2 / MCAP bag (--topic) is read frame by frame "
+                    "map.npz, and summary.json: frames_per_second, ms_per_frame end to end, and "
+                    "extract_ms_per_frame, OpenCV's extraction alone on up to 50 of the same frames); a video file or a ROS 1 / ROS 2 / MCAP bag (--topic) is read frame by frame "
                     "the same way, its frames named frame_000123 and their timestamps in detections.csv. "
                     "Observation matrices (--observations TEST.npy|.npz|.yml): openFABMAP's "
                     "batch mode, each row compared with the new place and all earlier rows, then added "
@@ -67,7 +68,7 @@ def add_parser(sub) -> None:
                         "settings differ. The result is the same as an uninterrupted run")
     p.add_argument("--json", action="store_true",
                    help="print the outcome as one JSON object on stdout instead of sentences (images: frame "
-                        "counts, every accepted loop closure and the output paths; matrices: summary.json's "
+                        "counts, every accepted loop closure, summary.json's content and the output paths; matrices: summary.json's "
                         "content and the files written)")
     add_image_options(p, on_bad_image="skip")
     add_shard_options(p)
@@ -152,14 +153,22 @@ def run(args) -> int:
             stamps.append(frame.timestamp)
             yield frame
 
+    from ...evaluation.frame_timing import FrameClock, time_extraction, timing_summary
+
+    # each frame is timed end to end; an evenly spaced sample of them is kept (at the working
+    # resolution) for OpenCV's extraction-only time, measured after the run (summary.json)
+    start = len(results)
+    expected = source.expected_count()
+    clock = FrameClock(lambda frame: models.encoder.load_image(frame.load())[0],
+                       total=None if expected is None else expected - start)
     # a resumed run re-reads the frames before the checkpoint for their names only (no decoding)
-    frames = encode_frames(models.encoder, tracked(source.frames(skip=len(results))), descriptor=descriptor,
-                           features=gv, start=len(results), on_bad_image=args.on_bad_image, skipped=skipped,
-                           downscaled=downscaled)
-    results = run_frames(detector, frames, start=len(results), total=source.expected_count(), results=results,
+    frames = encode_frames(models.encoder, clock.watch_source(tracked(source.frames(skip=start)), skip=start),
+                           descriptor=descriptor, features=gv, start=start, on_bad_image=args.on_bad_image,
+                           skipped=skipped, downscaled=downscaled)
+    results = run_frames(detector, clock.watch_results(frames), start=start, total=expected, results=results,
                          checkpoint_every=every, progress=not args.quiet,
-                         on_checkpoint=lambda det, res: save_run_checkpoint(
-                             ckpt, det, res, fingerprint, extra={"skipped": {str(k): v for k, v in skipped.items()}}))
+                         on_checkpoint=clock.untimed(lambda det, res: save_run_checkpoint(
+                             ckpt, det, res, fingerprint, extra={"skipped": {str(k): v for k, v in skipped.items()}})))
     if not results:
         raise SystemExit(f"fabplace run: {args.images}: no frame could be read ({source.describe()})")
     if len(names) != len(results):  # the recording ended before the frames the checkpoint holds
@@ -184,14 +193,27 @@ def run(args) -> int:
         done.unlink(missing_ok=True)
     n_acc = sum(r.accepted for r in results)
     n_skip = sum(is_skipped(r) for r in results)
+    from ...evaluation.report import write_json
+
+    extractor = models.encoder.extractor if models.encoder.uses_words else None
+    summary = {
+        "n_frames": len(results), "n_accepted": int(n_acc), "n_skipped": int(n_skip),
+        "extractor": None if extractor is None else extractor.name,
+        "max_side": models.encoder.max_side, "variant": cfg["fabmap"]["variant"],
+        "geometric_verification": bool(gv), "resumed_at_frame": start,
+        **timing_summary(clock.seconds, [] if extractor is None else
+                         time_extraction(extractor, clock.sample.values())),
+    }
+    write_json(out / "summary.json", summary)
     if getattr(args, "json", False):
         print(json.dumps({
             "n_frames": len(results), "n_accepted": int(n_acc), "n_skipped": int(n_skip),
             "n_downscaled": len(downscaled), "threshold": cfg["loop_closure"]["threshold"],
             "loop_closures": [{"frame": r.frame, "best_frame": r.best_frame, "probability": r.probability}
                               for r in results if r.accepted],
+            "summary": summary,
             "outputs": {"detections": str(out / "detections.csv"), "map": str(out / "map.npz"),
-                        "models": str(out / "models")},
+                        "models": str(out / "models"), "summary": str(out / "summary.json")},
         }, indent=2))
         return 0
     print(f"{len(results)} frames, {n_acc} loop closures accepted (p >= {cfg['loop_closure']['threshold']})"
@@ -199,7 +221,12 @@ def run(args) -> int:
     if downscaled:
         print(f"{len(downscaled)} frames larger than {models.encoder.max_side} px were shrunk to that longer "
               "side (--max-side / image.max_side; saved with the models)")
-    print(f"wrote {out / 'detections.csv'}, {out / 'map.npz'} and {out / 'models'}/")
+    if summary["frames_per_second"] is not None:
+        ex = summary["extract_ms_per_frame"]
+        print(f"{summary['frames_per_second']:.1f} frames/s end to end (median {summary['ms_per_frame']['median']:.2f} "
+              f"ms per frame)" + ("" if ex is None else f"; OpenCV {summary['extractor']} extraction alone: median "
+                                  f"{ex:.2f} ms on {summary['extract_sample_frames']} of the frames"))
+    print(f"wrote {out / 'detections.csv'}, {out / 'map.npz'}, {out / 'summary.json'} and {out / 'models'}/")
     return 0
 
 

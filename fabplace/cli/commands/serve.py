@@ -33,7 +33,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser(
         "serve", help="loop-closure service: post frames over HTTP, get decisions (needs fabplace[serve])",
         description="Serve named maps over HTTP/JSON: PUT /maps/NAME creates or opens a map, POST "
-                    "/maps/NAME/frames (body: a PNG or JPEG file) inserts a frame and answers its "
+                    "/maps/NAME/frames (body: a PNG or JPEG file, or JSON with the frame's keypoints and "
+                    "descriptors or its observation vector) inserts a frame and answers its "
                     "loop-closure decision, POST /maps/NAME/query answers without inserting, GET "
                     "/maps/NAME gives n_frames. Frames are processed as `fabplace run` processes a "
                     "folder. Every acknowledged frame is durable (an SQLite journal per map in DATA, "
