@@ -20,7 +20,7 @@ from .validation import check_int
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["GeometricCheck", "verify_pair", "verify_candidates"]
+__all__ = ["GeometricCheck", "ratio_matches_hamming", "verify_pair", "verify_candidates"]
 
 _MIN_MATCHES = 8  # the 8-point minimum; RANSAC on fewer matches says nothing
 
@@ -75,6 +75,90 @@ def _check_params(ratio, min_inliers, ransac_threshold, confidence, max_iters, r
         raise ValueError(f"max_iters must be >= 1; got {max_iters}")
     random_state = check_int("random_state", random_state)
     return ratio, min_inliers, ransac_threshold, confidence, max_iters, random_state
+
+
+def _ratio_matches_opencv(da: np.ndarray, db: np.ndarray, ratio: float, norm: int):
+    """Lowe's ratio test on OpenCV's brute-force k=2 matches (``norm``: cv2.NORM_*).
+
+    Returns (query indices, train indices), int64, in query order.
+    """
+    knn = cv2.BFMatcher(norm, crossCheck=False).knnMatch(da, db, k=2)
+    q_idx, t_idx = [], []
+    for pair in knn:
+        if len(pair) < 2:
+            continue
+        m, n = pair
+        if m.distance < ratio * n.distance:
+            q_idx.append(m.queryIdx)
+            t_idx.append(m.trainIdx)
+    return np.asarray(q_idx, dtype=np.int64), np.asarray(t_idx, dtype=np.int64)
+
+
+def _as_uint64_words(d: np.ndarray) -> np.ndarray:
+    """uint8 (n, B) packed bits as uint64 (n, ceil(B / 8)); zero padding keeps distances."""
+    d = np.ascontiguousarray(d, dtype=np.uint8)
+    n, n_bytes = d.shape
+    if n_bytes % 8:
+        padded = np.zeros((n, -(-n_bytes // 8) * 8), dtype=np.uint8)
+        padded[:, :n_bytes] = d
+        d = padded
+    return d.view(np.uint64)
+
+
+def ratio_matches_hamming(da: np.ndarray, db: np.ndarray, ratio: float = 0.8):
+    """Lowe's ratio-test matches of binary descriptors, as OpenCV's Hamming k=2 matcher gives.
+
+    Each row of ``da`` is matched to its nearest row of ``db``; the match is kept when its
+    distance is below ``ratio`` times the second-smallest distance. It gives the same matches
+    as ``cv2.BFMatcher(cv2.NORM_HAMMING).knnMatch(da, db, k=2)`` followed by the ratio test
+    (tests/test_orb_speed.py checks this against OpenCV and a numpy reference): with
+    ``ratio <= 1`` a kept match has a unique nearest row, so how ties are broken never
+    matters. It is several times faster (one numba kernel, no Python ``DMatch`` objects;
+    ``benchmarks/bench_orb_frame.py``).
+
+    Parameters
+    ----------
+    da : ndarray of uint8, shape (n_a, B)
+        Query descriptors (packed bits, e.g. ORB's 32 bytes).
+    db : ndarray of uint8, shape (n_b, B)
+        Train descriptors, same ``B``.
+    ratio : float, default 0.8
+        In (0, 1].
+
+    Returns
+    -------
+    query_idx, train_idx : ndarray of int64, shape (n_matches,)
+        Matched rows of ``da`` (increasing) and of ``db``. Empty when ``n_b < 2`` (no
+        second neighbour to compare with, as OpenCV).
+
+    Raises
+    ------
+    ValueError
+        Not 2-D uint8 arrays with the same number of columns, or ``ratio`` outside (0, 1].
+    """
+    da, db = np.asarray(da), np.asarray(db)
+    if da.ndim != 2 or db.ndim != 2 or da.dtype != np.uint8 or db.dtype != np.uint8:
+        raise ValueError(f"binary descriptors must be 2-D uint8 arrays; got {da.dtype} {da.shape} "
+                         f"and {db.dtype} {db.shape}")
+    if da.shape[1] != db.shape[1]:
+        raise ValueError(f"descriptor sizes differ: {da.shape[1]} and {db.shape[1]} bytes")
+    if not 0.0 < float(ratio) <= 1.0:
+        raise ValueError(f"ratio must be in (0, 1]; got {ratio}")
+    empty = np.zeros(0, dtype=np.int64)
+    if da.shape[0] == 0 or db.shape[0] < 2:
+        return empty, empty.copy()
+    from ._kernels import hamming as _hk  # numba only when binary descriptors are matched
+
+    n = da.shape[0]
+    best = np.empty(n, dtype=np.int64)
+    d1 = np.empty(n, dtype=np.int64)
+    d2 = np.empty(n, dtype=np.int64)
+    _hk._hamming_two_nearest(_as_uint64_words(da), _as_uint64_words(db), best, d1, d2)
+    # OpenCV compares float32 distances with a float64 product; integers below 2**24 are
+    # exact in float32, so the same comparison in float64 keeps the same matches
+    keep = d1 < float(ratio) * d2
+    q_idx = np.flatnonzero(keep).astype(np.int64)
+    return q_idx, best[keep]
 
 
 def verify_pair(
@@ -142,23 +226,16 @@ def verify_pair(
     if a.n < 2 or b.n < 2:
         return _rejected(0)
 
-    norm = cv2.NORM_HAMMING if a.binary else cv2.NORM_L2
-    matcher = cv2.BFMatcher(norm, crossCheck=False)
-    knn = matcher.knnMatch(a.descriptors, b.descriptors, k=2)
-    q_idx, t_idx = [], []
-    for pair in knn:
-        if len(pair) < 2:
-            continue
-        m, n = pair
-        if m.distance < ratio * n.distance:
-            q_idx.append(m.queryIdx)
-            t_idx.append(m.trainIdx)
-    n_matches = len(q_idx)
+    if a.binary:
+        q_idx, t_idx = ratio_matches_hamming(a.descriptors, b.descriptors, ratio)
+    else:
+        q_idx, t_idx = _ratio_matches_opencv(a.descriptors, b.descriptors, ratio, cv2.NORM_L2)
+    n_matches = int(q_idx.size)
     if n_matches < _MIN_MATCHES:
         return _rejected(n_matches)
 
-    pts_a = np.ascontiguousarray(a.keypoints[np.asarray(q_idx), :2], dtype=np.float32)
-    pts_b = np.ascontiguousarray(b.keypoints[np.asarray(t_idx), :2], dtype=np.float32)
+    pts_a = np.ascontiguousarray(a.keypoints[q_idx, :2], dtype=np.float32)
+    pts_b = np.ascontiguousarray(b.keypoints[t_idx, :2], dtype=np.float32)
     cv2.setRNGSeed(random_state)
     try:
         F, mask = cv2.findFundamentalMat(

@@ -67,27 +67,97 @@ def _hamming_row(X, i, C, j):
 _hamming_row = jit(_hamming_row)
 
 
+_ROWS_PER_CHUNK = 64  # query rows sharing one distance buffer (one allocation per chunk)
+
+
+def _distances_to_all(X, i, Ct, buf):
+    """``buf[j] = popcount(X[i] ^ centre j)`` for every centre j.
+
+    X : (N, W) uint64, Ct : (W, K) uint64, the centres transposed, buf : (K,) uint64 out.
+    Word w of every centre is contiguous in ``Ct[w]``, so the loop over centres is a
+    vectorisable stream (LLVM turns ``ctpop`` into VPOPCNTQ / a pshufb count), several
+    times faster than one centre at a time along its row.
+    """
+    n_words, k = Ct.shape
+    if n_words == 0:
+        for j in range(k):
+            buf[j] = np.uint64(0)
+        return
+    x = X[i, 0]
+    for j in range(k):
+        buf[j] = _popcount64(x ^ Ct[0, j])
+    for w in range(1, n_words):
+        x = X[i, w]
+        for j in range(k):
+            buf[j] += _popcount64(x ^ Ct[w, j])
+
+
+_distances_to_all = jit(_distances_to_all)
+
+
 def _hamming_nearest(X, C, labels, dists):
     """Nearest row of ``C`` for every row of ``X`` (Hamming; ties -> lowest index).
 
     X : (N, W) uint64, C : (K, W) uint64, labels : (N,) int64 out, dists : (N,) int64 out.
+    With K = 0 every label is -1 and every distance 2**62.
     """
     n = X.shape[0]
     k = C.shape[0]
-    for i in prange(n):
-        best = np.int64(-1)
-        best_d = np.int64(1 << 62)
-        for j in range(k):
-            d = np.int64(_hamming_row(X, i, C, j))
-            if d < best_d:  # strict: the first (lowest-index) minimum wins
-                best_d = d
-                best = j
-        labels[i] = best
-        dists[i] = best_d
+    Ct = np.ascontiguousarray(C.T)  # (W, K): see _distances_to_all
+    n_chunks = (n + _ROWS_PER_CHUNK - 1) // _ROWS_PER_CHUNK
+    for c in prange(n_chunks):
+        buf = np.empty(k, dtype=np.uint64)
+        for i in range(c * _ROWS_PER_CHUNK, min(n, (c + 1) * _ROWS_PER_CHUNK)):
+            _distances_to_all(X, i, Ct, buf)
+            best = np.int64(-1)
+            best_d = np.int64(1 << 62)
+            for j in range(k):
+                d = np.int64(buf[j])
+                if d < best_d:  # strict: the first (lowest-index) minimum wins
+                    best_d = d
+                    best = j
+            labels[i] = best
+            dists[i] = best_d
 
 
 _hamming_nearest_parallel = jit(_hamming_nearest, parallel=True)
 _hamming_nearest = jit(_hamming_nearest)
+
+
+def _hamming_two_nearest(X, C, best, d1, d2):
+    """Nearest row of ``C`` for every row of ``X``, and the distance of the runner-up.
+
+    X : (N, W) uint64, C : (K, W) uint64; out, each (N,) int64: ``best`` the index of the
+    nearest row (ties -> lowest index), ``d1`` its distance, ``d2`` the second smallest
+    distance counted with multiplicity (``d2 == d1`` when the minimum is tied; 2**62 when
+    K < 2). These are what a k=2 nearest-neighbour match gives Lowe's ratio test: a match
+    with ``d1 < ratio * d2`` (ratio <= 1) has a unique nearest row, so ``best`` is the
+    same whatever order a matcher breaks ties in.
+    """
+    n = X.shape[0]
+    k = C.shape[0]
+    Ct = np.ascontiguousarray(C.T)  # (W, K): see _distances_to_all
+    buf = np.empty(k, dtype=np.uint64)
+    for i in range(n):
+        _distances_to_all(X, i, Ct, buf)
+        b = np.int64(-1)
+        m1 = np.int64(1 << 62)
+        m2 = np.int64(1 << 62)
+        for j in range(k):
+            d = np.int64(buf[j])
+            if d < m2:
+                if d < m1:  # strict: the first (lowest-index) minimum stays the best
+                    m2 = m1
+                    m1 = d
+                    b = j
+                else:
+                    m2 = d
+        best[i] = b
+        d1[i] = m1
+        d2[i] = m2
+
+
+_hamming_two_nearest = jit(_hamming_two_nearest)
 
 
 def _hamming_distances(X, C, out):
