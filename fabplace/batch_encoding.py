@@ -29,6 +29,7 @@ import numpy as np
 from .choices import BAD_IMAGE_POLICIES
 from .exceptions import FabplaceError, FormatError, ImageError
 from .io import atomic_write, read_npy
+from .progress import progress_bar
 
 logger = logging.getLogger(__name__)
 
@@ -161,7 +162,7 @@ def _encode_on_worker(encoder_path: str, fingerprint: str, image: str) -> np.nda
 
 
 def encode_collection(encoder, images: Sequence, *, cache_dir=None, client=None,
-                      on_bad_image: str = "error") -> EncodedCollection:
+                      on_bad_image: str = "error", progress: bool = False) -> EncodedCollection:
     """Encode images into an observation matrix, reusing and filling a per-image cache.
 
     Parameters
@@ -179,6 +180,9 @@ def encode_collection(encoder, images: Sequence, *, cache_dir=None, client=None,
         ``"error"``: the first image that cannot be encoded raises
         :class:`~fabplace.exceptions.ImageError` naming it (the rows finished so far stay
         cached). ``"skip"``: log it, leave its row zero, record it in ``skipped``.
+    progress : bool, default=False
+        Show a progress bar on stderr over the images still to encode (cached rows are
+        read before it starts), in this process or as the Dask answers arrive.
 
     Returns
     -------
@@ -234,7 +238,7 @@ def encode_collection(encoder, images: Sequence, *, cache_dir=None, client=None,
             _write_cached(entries[i], row)
 
     if client is None:
-        for i in todo:
+        for i in progress_bar(todo, enabled=progress, desc="encoding", total=len(todo)):
             try:
                 row = _encode_one(encoder, images[i])
             except (FabplaceError, ValueError, OSError) as exc:
@@ -242,14 +246,14 @@ def encode_collection(encoder, images: Sequence, *, cache_dir=None, client=None,
                 continue
             done(i, row)
     elif todo:
-        _encode_on_dask(client, encoder, fp, images, todo, cache, done, bad)
+        _encode_on_dask(client, encoder, fp, images, todo, cache, done, bad, progress)
     n_encoded = len(todo) - len(skipped)
     logger.info("encoded %d images (%d from the cache, %d skipped)", n_encoded, n_cached, len(skipped))
     return EncodedCollection(observations=X, images=images, n_encoded=n_encoded, n_cached=n_cached,
                              skipped=skipped, fingerprint=fp)
 
 
-def _encode_on_dask(client, encoder, fp, images, todo, cache, done, bad) -> None:
+def _encode_on_dask(client, encoder, fp, images, todo, cache, done, bad, progress=False) -> None:
     """Encode rows ``todo`` on the client's workers, a bounded number of tasks in flight."""
     from .cluster import require_distributed
 
@@ -278,7 +282,9 @@ def _encode_on_dask(client, encoder, fp, images, todo, cache, done, bad) -> None
         for _ in range(window):
             submit_next()
         try:
-            for fut in pending:
+            # the bar counts answers in arrival order; ``pending`` grows as tasks are
+            # submitted, so its length is not the total: give it explicitly
+            for fut in progress_bar(pending, enabled=progress, desc="encoding (Dask)", total=len(todo)):
                 i = inflight.pop(fut)
                 try:
                     row = fut.result()

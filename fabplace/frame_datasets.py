@@ -11,6 +11,12 @@ The frames are decoded one at a time and written losslessly (PNG) into
 folder is then an ordinary layout-v1 dataset, so every part of the evaluation (encoding,
 baselines, route check, plots, reports) reads it as it reads any other, memory stays flat
 however long the recording, and the pixels are exactly those ``fabplace run`` encodes.
+
+Each frame's timestamp (bag header stamp or video position, see
+:class:`~fabplace.frame_sources.Frame`) goes into ``DEST/timestamps.csv`` (``image,
+timestamp``), which ``dataset.json`` names under ``"frame_timestamps"``;
+:func:`frame_timestamps` reads it back, so the evaluation's ``detections.csv`` carries
+the same ``timestamp`` column as ``fabplace run``'s.
 """
 from __future__ import annotations
 
@@ -27,10 +33,14 @@ from .frame_sources import FrameSource
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["FRAME_SUFFIX", "write_recording_dataset"]
+__all__ = ["FRAME_SUFFIX", "TIMESTAMPS_FILE", "write_recording_dataset", "frame_timestamps"]
 
 #: Lossless, so the evaluation sees the decoded pixels unchanged.
 FRAME_SUFFIX = ".png"
+#: The per-frame timestamps beside the written frames (named in ``dataset.json``).
+TIMESTAMPS_FILE = "timestamps.csv"
+#: The ``dataset.json`` key naming :data:`TIMESTAMPS_FILE`.
+_TIMESTAMPS_KEY = "frame_timestamps"
 
 
 def write_recording_dataset(dataset_dir, source: FrameSource, dest, *, on_bad_image: str = "error") -> Path:
@@ -75,6 +85,7 @@ def write_recording_dataset(dataset_dir, source: FrameSource, dest, *, on_bad_im
     for old in images.glob(f"frame_*{FRAME_SUFFIX}"):  # a shorter recording must not inherit frames
         old.unlink()
     written: set[str] = set()
+    stamps: list[tuple[str, float | None]] = []  # (image name, seconds), in frame order
     n_bad = 0
     for frame in source.frames():
         target = images / (frame.name + FRAME_SUFFIX)
@@ -96,6 +107,7 @@ def write_recording_dataset(dataset_dir, source: FrameSource, dest, *, on_bad_im
         with atomic_write(target) as fh:
             fh.write(buf.tobytes())
         written.add(target.name)
+        stamps.append((target.name, frame.timestamp))
     if not written:
         raise DatasetError(f"{source.describe()}: the recording holds no frame")
     logger.info("%s: %d frames written to %s (%d unreadable)", source.describe(), len(written), images, n_bad)
@@ -105,9 +117,60 @@ def write_recording_dataset(dataset_dir, source: FrameSource, dest, *, on_bad_im
     if (root / "positions.csv").is_file():
         atomic_write_text(dest / "positions.csv",
                           _renamed_csv(root / "positions.csv", {1: 0}, written, source.every))
-    meta = {**meta, "frames_from": source.describe()}
+    buf = io.StringIO()
+    # repr: the shortest text that reads back as the same float, as detections.csv writes it
+    csv.writer(buf, lineterminator="\n").writerows(
+        [("image", "timestamp")] + [(n, "" if t is None else repr(float(t))) for n, t in stamps])
+    atomic_write_text(dest / TIMESTAMPS_FILE, buf.getvalue())
+    meta = {**meta, "frames_from": source.describe(), _TIMESTAMPS_KEY: TIMESTAMPS_FILE}
     atomic_write_text(dest / "dataset.json", json.dumps(meta, indent=2) + "\n")
     return dest
+
+
+def frame_timestamps(dataset) -> dict | None:
+    """The recording timestamps of a dataset written by :func:`write_recording_dataset`.
+
+    Parameters
+    ----------
+    dataset : fabplace.datasets.Dataset
+
+    Returns
+    -------
+    dict of str to (float or None), or None
+        Image file name -> timestamp in seconds (None where the recording had none).
+        None for a dataset whose ``dataset.json`` names no timestamps file (an image
+        folder: its frames carry no timestamps).
+
+    Raises
+    ------
+    DatasetError
+        The named file is missing or malformed.
+    """
+    name = dataset.meta.get(_TIMESTAMPS_KEY) if isinstance(dataset.meta, dict) else None
+    if name is None:
+        return None
+    if not isinstance(name, str) or Path(name).name != name:
+        # a bare file name only: dataset.json must not point outside its folder
+        raise DatasetError(f"{dataset.root / 'dataset.json'}: {_TIMESTAMPS_KEY} must be a file name in the "
+                           f"dataset folder, got {name!r}")
+    path = Path(dataset.root) / name
+    try:
+        with path.open(newline="", encoding="utf-8-sig") as fh:
+            rows = list(csv.reader(fh))
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read the frame timestamps ({exc.strerror or exc})") from None
+    if not rows or [c.strip() for c in rows[0]] != ["image", "timestamp"]:
+        raise DatasetError(f"{path}: the first line must be 'image,timestamp'")
+    out: dict = {}
+    for line, row in enumerate(rows[1:], start=2):
+        if len(row) != 2:
+            raise DatasetError(f"{path}, line {line}: expected 2 cells (image, timestamp), got {len(row)}")
+        text = row[1].strip()
+        try:
+            out[row[0].strip()] = float(text) if text else None
+        except ValueError:
+            raise DatasetError(f"{path}, line {line}: timestamp {text!r} is not a number") from None
+    return out
 
 
 def _sequence_meta(root: Path) -> dict:

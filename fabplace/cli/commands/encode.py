@@ -63,7 +63,7 @@ def run(args) -> int:
     cache = Path(args.cache) if args.cache else default_cache(out)
     with client_from_args(args, "encode") as client:
         result = encode_collection(models.encoder, images, cache_dir=cache, client=client,
-                                   on_bad_image=args.on_bad_image)
+                                   on_bad_image=args.on_bad_image, progress=not args.quiet)
     save_observations(out, result.observations, params={
         "images": [p.name for p in images], "encoder": result.fingerprint, "models": str(models.source),
         "max_side": int(models.encoder.max_side),
