@@ -10,14 +10,18 @@ Prints a table (median over queries) and optionally writes JSON:
 
 Timed per query (one thread for FabMap, which would otherwise use prange):
 - ``fabmap2_topk``: ``FabMap2.search_pruned(z, 10)``: the exact top 10 with MaxScore pruning
-  and normaliser bounds (ALGORITHMS.md section 19),
+  over windows of place ids, and normaliser bounds (ALGORITHMS.md section 19),
 - ``fabmap2_exhaustive``: ``FabMap2.search(z, 10)``: top 10 + exact normaliser from every
-  posting of the query's words (the baseline, same run; ``topk_over_exhaustive`` = ratio),
+  posting of the query's words (the baseline). The two are timed interleaved, query by
+  query (``--repeats`` rounds), so that a loaded machine slows both alike;
+  ``topk_over_exhaustive`` is the ratio of their medians. The load average is recorded.
 - ``fabmap2_dense``: ``FabMap2.compare(z)`` (dense (1 + n_places) output, O(n_places)),
 - ``fabmap1``: ``FabMap.compare(z)`` with the exact numba kernel (up to 10k places).
 """
 import argparse
+import functools
 import json
+import os
 import platform
 import statistics
 import time
@@ -28,6 +32,7 @@ import numpy as np
 from fabplace.chow_liu import ChowLiuTree
 from fabplace.fabmap import FabMap
 from fabplace.fabmap2 import FabMap2
+from fabplace.io import atomic_write_text
 
 DENSITY = 0.03
 
@@ -87,6 +92,21 @@ def median_ms(fn, Q):
     return 1e3 * statistics.median(out)
 
 
+def paired_median_ms(fns, Q, repeats):
+    """Median ms per query of each function, timed interleaved (query by query, round after
+    round) so that the machine's load weighs on all of them alike."""
+    for fn in fns:
+        fn(Q[0])  # warm-up (JIT)
+    out = [[] for _ in fns]
+    for _ in range(repeats):
+        for z in Q:
+            for times, fn in zip(out, fns):
+                t0 = time.perf_counter()
+                fn(z)
+                times.append(time.perf_counter() - t0)
+    return [1e3 * statistics.median(t) for t in out]
+
+
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--json")
@@ -95,7 +115,12 @@ def main():
     ap.add_argument("--quick", action="store_true", help="1k and 10k places only")
     ap.add_argument("--places", type=int, nargs="+", metavar="N",
                     help="these map sizes, V = 1000 only (pruned against exhaustive top-k)")
+    ap.add_argument("--repeats", type=int, default=3,
+                    help="rounds over the queries for the pruned and exhaustive timings")
     args = ap.parse_args()
+    if args.repeats < 1 or args.queries < 1:
+        raise SystemExit("fabplace: --repeats and --queries need values >= 1")
+    load_before = os.getloadavg()
     numba.set_num_threads(1)
     sizes = [1000, 10000] if args.quick else [1000, 10000, 100000]
     if args.million:
@@ -128,8 +153,9 @@ def main():
             hits = sum(int(f2.top_k(z, 1)[0][0] == i) for z, i in zip(Q, src))
             pruned = [f2.search_pruned(z, 10) for z in Q]
             same = all(np.array_equal(r.places, f2.search(z, 10)[0]) for r, z in zip(pruned, Q))
-            topk_ms = median_ms(lambda z: f2.search_pruned(z, 10), Q)
-            exhaustive_ms = median_ms(lambda z: f2.search(z, 10), Q)
+            topk_ms, exhaustive_ms = paired_median_ms(
+                [functools.partial(f2.search_pruned, k=10), functools.partial(f2.search, k=10)],
+                Q, args.repeats)
             row = {
                 "V": V, "n_places": n, "build_s": build,
                 "positive_words_per_query": float(Q.sum(1).mean()),
@@ -144,6 +170,7 @@ def main():
                 "pruned_places_scored": float(np.median([r.stats["places_scored"] for r in pruned])),
                 "pruned_postings_visited": float(np.median([r.stats["postings_visited"]
                                                             for r in pruned])),
+                "pruned_windows": float(np.median([r.stats["windows"] for r in pruned])),
                 "fabmap2_dense_ms": median_ms(f2.compare, Q),
                 "fabmap1_ms": median_ms(f1.compare, Q) if f1.n_places == n else None,
                 "fabmap1_bytes_per_place": 8 * V if f1.n_places == n else None,
@@ -171,10 +198,13 @@ def main():
                           f"({c['words_kept_per_image']:.0f} words/image kept)" for c in real["cuts"]))
     if args.json:
         meta = {"python": platform.python_version(), "machine": platform.machine(),
-                "numba_threads": 1, "queries": args.queries}
-        with open(args.json, "w") as fh:
-            json.dump({"meta": meta, "rows": rows, "topk_scaling": scaling,
-                       "real_word_statistics": real}, fh, indent=1)
+                "numba_threads": 1, "queries": args.queries, "repeats": args.repeats,
+                "load_average_1_5_15min_before": list(load_before),
+                "load_average_1_5_15min_after": list(os.getloadavg()),
+                "cpus": os.cpu_count()}
+        atomic_write_text(args.json, json.dumps({"meta": meta, "rows": rows,
+                                                 "topk_scaling": scaling,
+                                                 "real_word_statistics": real}, indent=1))
 
 
 if __name__ == "__main__":

@@ -29,6 +29,7 @@ from ._kernels.inverted import (
     _dense_scores_jit,
     _gather_terms_jit,
     _gather_untouched_shifted_jit,
+    _observed_words_jit,
     _query_dense_jit,
     _query_gather_jit,
     _query_terms_jit,
@@ -38,19 +39,21 @@ from ._kernels.inverted import (
 from ._kernels.topk import (
     FS_EX_MAX,
     FS_EX_SUM,
-    FS_PRUNED_MAX,
-    FS_REST,
+    FS_THETA,
+    FS_TOL,
     N_FSTATS,
     N_STATS,
-    ST_BLOCKS_SKIPPED,
-    ST_CHECKPOINTS,
-    ST_LISTS_VISITED,
-    ST_POSTINGS_SKIPPED,
+    ST_CANDIDATES,
+    ST_POSTINGS_TOTAL,
     ST_POSTINGS_VISITED,
-    ST_PRUNED_TOUCHED,
-    ST_PRUNED_UNTOUCHED,
     ST_SCORED,
+    ST_SEEDED,
+    ST_SEGMENTS_VISITED,
+    ST_WINDOWS,
+    ST_WINDOWS_DENSE,
+    ST_WINDOWS_SKIPPED,
     _block_maxima_jit,
+    _insert_sorted_jit,
     _pruned_top_k_jit,
 )
 from .exceptions import FormatError
@@ -75,10 +78,20 @@ _BLOCK = 64
 # another order than the exact scores (errors ~1e-15 relative; this leaves a wide margin).
 _PRUNE_TOL = 1e-9
 _METHODS = ("exact", "pruned")
-# The pruned top-k's exchange rate between scoring a place exactly (a few cache misses on
-# the forward index) and visiting one posting (a near-sequential write): measured ~250 at
-# 100k places; lower values visit fewer lists and score more places.
-_EXACT_COST = 64.0
+# The pruned top-k works on windows of this many place ids: its accumulator (8 bytes a
+# place, 256 KiB) and candidate list stay in the L2 cache, however scattered a rare word's
+# postings are (benchmarks/results/fabmap2_topk.json; 4096 to 65536 were tried).
+_WINDOW = 32768
+# The first window is _WINDOW / _FIRST_WINDOW_DIV places (the sizes double from there): the
+# threshold is still low in the first windows, and many of their places are candidates.
+_FIRST_WINDOW_DIV = 32
+# Places scored exactly before the first window to seed the threshold (the places of the
+# query's rarest, most telling words; more did not pay on 1M-place maps).
+_SEED = 32
+# The pruned top-k's exchange rate between scoring a place exactly (its forward-index words:
+# cache misses, ~1 us) and visiting one posting of a window's segment (a write into the
+# cached accumulator, ~1 ns); 300 and 1000 measured alike at 1M places, 1000 better below.
+_EXACT_COST = 1000.0
 
 FORMAT_VERSION = 1
 _KIND = "fabmap2_map"
@@ -128,7 +141,8 @@ def _log_terms(tables, prior, pzge, pzgne):
 class _InvertedIndex:
     """Appendable inverted index of binary place models with incremental defaults.
 
-    Postings: one int32 pool, a segment per word with spare capacity; a full segment moves to
+    Postings: one int32 pool, a segment per word with spare capacity, sorted by place id (new
+    places have the largest ids; ``update`` inserts in order); a full segment moves to
     the end of the pool with twice the capacity, and the pool is compacted when more than half
     of it is abandoned segments. Top-k of untouched places: the places sorted by default at the
     last rebuild (``order``) plus the places added or changed since (``recent``); rebuilt, with
@@ -171,9 +185,18 @@ class _InvertedIndex:
         self._tpos = np.full(V, -1, dtype=np.int64)
         self._tbuf = np.empty(2 * V + 1, dtype=np.int64)
         self._exbuf = np.empty(0, dtype=np.float64)
-        self._cand = np.empty(0, dtype=np.int32)
-        self._bsorted = np.empty(0, dtype=np.float64)  # block maxima, decreasing
-        self._bsorted_blocks = -1  # blocks it was sorted over (-1: stale)
+        self._cur = np.empty(2 * V + 1, dtype=np.int64)
+        # the pruned top-k's window size and seed budget (None: _SEED); attributes so that
+        # tests can force small windows and either seeding regime
+        self.prune_window = _WINDOW
+        self.prune_seed = None
+        self._accw = np.zeros(0, dtype=np.float64)  # window scratch, sized at the first query
+        self._candw = np.empty(0, dtype=np.int32)
+        # one-byte upper bounds of the defaults for the pruned top-k's candidate scan:
+        # default_i <= dq_lo + dcode[i] * dq_step; the scale is set at each rebuild (255: no
+        # bound, e.g. before the first one)
+        self.dcode = np.empty(0, dtype=np.uint8)
+        self.dq_lo, self.dq_step = 0.0, 1.0
         self.lock = threading.Lock()
         # scratch of the one-observation path: a query has at most n_obs + V <= 2V pairs
         self._qs = np.empty(2 * V + 1, dtype=np.int64)
@@ -194,11 +217,35 @@ class _InvertedIndex:
         return w
 
     def _append_postings(self, words, places):
+        """Append postings (word, place) in the given order per word; a list stays sorted by
+        place id when the places are new ones in increasing order."""
         if words.size == 0:
             return
         srt = np.argsort(words, kind="stable")
         w, p = words[srt], places[srt]
         uniq, first, cnt = np.unique(w, return_index=True, return_counts=True)
+        self._reserve_postings(uniq, cnt)
+        rank = np.arange(w.size) - np.repeat(first, cnt)
+        self.pool[self.start[w] + self.count[w] + rank] = p
+        self.count[uniq] += cnt
+        if self.waste > self.pool_used // 2:
+            self._compact()
+
+    def _insert_postings(self, words, place):
+        """Insert an existing ``place`` into the lists of ``words`` (distinct, not holding it
+        yet) at its sorted position: every list stays sorted by place id, as the pruned top-k
+        needs (its windows cut lists with forward-only cursors)."""
+        if words.size == 0:
+            return
+        uniq = np.unique(words)
+        self._reserve_postings(uniq, np.ones(uniq.size, dtype=np.int64))
+        _insert_sorted_jit(self.pool, self.start, self.count, uniq, int(place))
+        if self.waste > self.pool_used // 2:
+            self._compact()
+
+    def _reserve_postings(self, uniq, cnt):
+        """Room for ``cnt`` more postings in each list of ``uniq`` (distinct words): a full
+        segment moves, in order, to the end of the pool with twice the capacity."""
         need = self.count[uniq] + cnt
         grow = need > self.cap[uniq]
         if np.any(grow):
@@ -216,11 +263,6 @@ class _InvertedIndex:
             self.start[gq] = new_start
             self.cap[gq] = new_cap
             self.pool_used += total
-        rank = np.arange(w.size) - np.repeat(first, cnt)
-        self.pool[self.start[w] + self.count[w] + rank] = p
-        self.count[uniq] += cnt
-        if self.waste > self.pool_used // 2:
-            self._compact()
 
     def _compact(self):
         cnt = self.count
@@ -242,6 +284,7 @@ class _InvertedIndex:
         self.mark = _grown(self.mark, need, 0)
         self.touched = _grown(self.touched, need)
         self.ext_head = _grown(self.ext_head, need, -1)
+        self.dcode = _grown(self.dcode, need, 255)
         # sized by the defaults' capacity: add_one fills that without calling here
         self.blockmax = _grown(self.blockmax, -(-self.defaults.shape[0] // _BLOCK), -np.inf)
 
@@ -257,6 +300,7 @@ class _InvertedIndex:
         self.defaults[base: base + n] = dflt
         if n:
             np.maximum.at(self.blockmax, ids // _BLOCK, dflt)
+            self.dcode[base: base + n] = _default_codes(dflt, self.dq_lo, self.dq_step)
             self.default_absmax = max(self.default_absmax, float(np.abs(dflt).max()))
         used = int(self.fwd_indptr[base])
         self.fwd_indptr = _grown(self.fwd_indptr, base + n + 1)
@@ -302,6 +346,7 @@ class _InvertedIndex:
             words = self.fwd_indices[used: used + nw].astype(np.int64)
             self._append_postings(words, np.full(nw, i, dtype=np.int32))
         self.defaults[i] = dflt
+        self.dcode[i] = _default_code(dflt, self.dq_lo, self.dq_step)
         if dflt > self.blockmax[i // _BLOCK]:
             self.blockmax[i // _BLOCK] = dflt
         if abs(dflt) > self.default_absmax:
@@ -322,7 +367,7 @@ class _InvertedIndex:
         new = np.setdiff1d(np.flatnonzero(zrow), self.words_of(i), assume_unique=True)
         if new.size == 0:
             return
-        self._append_postings(new.astype(np.int64), np.full(new.size, i, dtype=np.int32))
+        self._insert_postings(new.astype(np.int64), i)
         self.extra[i] = np.concatenate([self.extra.get(i, np.empty(0, np.int32)),
                                         new.astype(np.int32)])
         self._append_extra(i, new.astype(np.int32))
@@ -330,8 +375,8 @@ class _InvertedIndex:
         self.defaults[i] = old + self.d1[new].sum()
         b = i // _BLOCK
         self.blockmax[b] = max(self.blockmax[b], self.defaults[i])  # stays an upper bound
+        self.dcode[i] = _default_code(float(self.defaults[i]), self.dq_lo, self.dq_step)
         self.default_absmax = max(self.default_absmax, abs(float(self.defaults[i])))
-        self._bsorted_blocks = -1
         if self.s_all is not None:
             r = np.exp(old - self.s_all)
             if r < 0.5:  # removing old from the running sum is then well conditioned
@@ -361,6 +406,9 @@ class _InvertedIndex:
             if self.n:  # exact maxima again (update only ever raises them)
                 _block_maxima_jit(self.defaults, self.n, _BLOCK, self.blockmax)
                 self.default_absmax = float(np.abs(d).max())
+                lo, hi = float(d.min()), float(d.max())
+                self.dq_lo, self.dq_step = lo, (hi - lo) / 254.0 if hi > lo else 1.0
+                self.dcode[: self.n] = _default_codes(d, self.dq_lo, self.dq_step)
             self.valid[: self.n] = 1
             self.in_recent[: self.n] = 0
             self.recent = []
@@ -413,6 +461,11 @@ class _InvertedIndex:
         return (np.arange(n, dtype=np.int64), scores, visited, top,
                 float(lse) if norm else None)
 
+    def _set_window_scratch(self, window):
+        """Scratch of the pruned top-k for windows of ``window`` place ids (all zero)."""
+        self._accw = np.zeros(window, dtype=np.float64)
+        self._candw = np.empty(window, dtype=np.int32)
+
     def pruned(self, zrow, k):
         """Exact top-k of one query (uint8 (V,), C-contiguous) by MaxScore pruning.
 
@@ -424,69 +477,66 @@ class _InvertedIndex:
         ids : ndarray of int64, shape (min(k, n),)
         scores : ndarray of float64, same shape
         stats : dict
-            Counters of the kernel (places scored, pruned, blocks skipped, postings visited).
+            Counters of the kernel (places scored, seeded and pruned, windows, postings
+            visited and skipped).
         log_sum : tuple of float
             (lower, upper) bound of logsumexp of every place's score (no new place).
         """
-        words = np.flatnonzero(zrow)
         with self.lock:
             n = self.n
             k = min(int(k), n)
+            qs, ws = self._qs, self._ws
+            words = self._words[: _observed_words_jit(zrow, self._words)]
+            m = _query_terms_jit(words, zrow, self.kparent, self.child_indptr,
+                                 self.child_indices, self.d2, self.d3, self.d4, qs, ws)
             if k == 0:
-                empty = {"places_scored": 0, "places_pruned": n, "blocks_skipped": 0,
-                         "lists_visited": 0, "postings_visited": 0, "postings_skipped": 0}
+                empty = {"places_scored": 0, "places_seeded": 0, "places_pruned": n,
+                         "windows": 0, "windows_skipped": 0, "windows_dense": 0,
+                         "candidates": 0, "segments_visited": 0, "lists": int(m),
+                         "postings_visited": 0,
+                         "postings_skipped": int(self.count[qs[:m]].sum())}
                 lse = self.log_sum_defaults() if n == 0 else None
                 return (np.empty(0, np.int64), np.empty(0), empty,
                         (-np.inf, -np.inf) if lse is not None else (-np.inf, np.inf))
-            qs, ws = self._qs, self._ws
-            m = _query_terms_jit(words, zrow, self.kparent, self.child_indptr,
-                                 self.child_indices, self.d2, self.d3, self.d4, qs, ws)
-            visited_all = int(self.count[qs[:m]].sum())
-            # the exhaustive path sums the dense way exactly when it takes its dense branch
-            dense_order = n >= _DENSE_MIN_PLACES and visited_all >= n // 2
-            wpos = np.maximum(ws[:m], 0.0)
-            order = np.lexsort((self.count[qs[:m]], -wpos)).astype(np.int64)
-            tol = _PRUNE_TOL * (1.0 + float(np.abs(ws[:m]).sum()) + self.default_absmax)
             if self._exbuf.shape[0] < n:
                 self._exbuf = np.empty(max(n, 2 * self._exbuf.shape[0]), dtype=np.float64)
-                self._cand = np.empty(self._exbuf.shape[0], dtype=np.int32)
-            n_blocks = -(-n // _BLOCK)
-            if self._bsorted_blocks != n_blocks:  # the stopping estimate's view of blocks
-                self._bsorted = -np.sort(-self.blockmax[:n_blocks])
-                self._bsorted_blocks = n_blocks
+            window = max(1, int(self.prune_window))
+            need = min(window, n)  # no window is larger than the map
+            if self._accw.shape[0] < need:
+                self._set_window_scratch(min(window, max(need, 2 * self._accw.shape[0])))
+            seed = _SEED if self.prune_seed is None else self.prune_seed
             top_ids = np.empty(k, dtype=np.int64)
             top_scores = np.empty(k, dtype=np.float64)
-            st = np.zeros(N_STATS, dtype=np.int64)
-            fs = np.zeros(N_FSTATS, dtype=np.float64)
-            _pruned_top_k_jit(qs, ws, m, order, self.start, self.count, self.pool,
-                              self.defaults, n, self.fwd_indptr, self.fwd_indices,
-                              self.ext_head, self.ext_pool, self.order, self.valid,
-                              self._tpos, self._tbuf, self.acc, self.mark, self.touched,
-                              self._cand, self._exbuf,
-                              self.blockmax, self._bsorted, _BLOCK, k, dense_order, tol,
-                              _EXACT_COST, top_ids, top_scores, st, fs)
-            bmax = float(self.blockmax[:n_blocks].max())
-            s_all = self.log_sum_defaults()
-        stats = {"places_scored": int(st[ST_SCORED]),
-                 "places_pruned": int(st[ST_PRUNED_TOUCHED] + st[ST_PRUNED_UNTOUCHED]),
-                 "blocks_skipped": int(st[ST_BLOCKS_SKIPPED]),
-                 "lists_visited": int(st[ST_LISTS_VISITED]), "lists": int(m),
-                 "postings_visited": int(st[ST_POSTINGS_VISITED]),
-                 "postings_skipped": int(st[ST_POSTINGS_SKIPPED]),
-                 "checkpoints": int(st[ST_CHECKPOINTS])}
-        # normaliser: the exact scores, plus at most n_p * exp(max bound) for the touched
-        # places pruned and exp(rest) * sum(exp(default)) for the untouched ones pruned
-        # (their scores are <= default + rest); the pruned places add >= 0
-        exact = fs[FS_EX_MAX] + math.log(fs[FS_EX_SUM]) if st[ST_SCORED] else -np.inf
-        parts = [exact]
-        n_pt, n_pu = int(st[ST_PRUNED_TOUCHED]), int(st[ST_PRUNED_UNTOUCHED])
-        if n_pt:
-            parts.append(math.log(n_pt) + fs[FS_PRUNED_MAX] + tol)
-        if n_pu:
-            rest = fs[FS_REST]
-            parts.append(min(s_all + _PRUNE_TOL * (1.0 + abs(s_all)),
-                             math.log(n_pu) + bmax) + rest + tol)
-        upper = _lse(np.asarray(parts, dtype=np.float64))
+            st = np.empty(N_STATS, dtype=np.int64)
+            fs = np.empty(N_FSTATS, dtype=np.float64)
+            # the exhaustive path's dense branch (its summation order) is taken per query
+            # by the same rule inside the kernel
+            _pruned_top_k_jit(qs, ws, m, self.start, self.count, self.pool, self.defaults, n,
+                              self.fwd_indptr, self.fwd_indices, self.ext_head, self.ext_pool,
+                              self.order, self.valid, self.blockmax, _BLOCK, self.dcode,
+                              self.dq_lo, self.dq_step, window,
+                              max(1, window // _FIRST_WINDOW_DIV), int(seed), self._tpos,
+                              self._tbuf, self.mark, self._accw, self._candw, self._cur,
+                              self._exbuf, k, _DENSE_MIN_PLACES, _PRUNE_TOL,
+                              self.default_absmax, _EXACT_COST, top_ids, top_scores, st, fs)
+        n_scored = int(st[ST_SCORED])
+        visited = int(st[ST_POSTINGS_VISITED])
+        stats = {"places_scored": n_scored, "places_seeded": int(st[ST_SEEDED]),
+                 "places_pruned": n - n_scored, "windows": int(st[ST_WINDOWS]),
+                 "windows_skipped": int(st[ST_WINDOWS_SKIPPED]),
+                 "windows_dense": int(st[ST_WINDOWS_DENSE]),
+                 "candidates": int(st[ST_CANDIDATES]),
+                 "segments_visited": int(st[ST_SEGMENTS_VISITED]), "lists": int(m),
+                 "postings_visited": visited,
+                 "postings_skipped": int(st[ST_POSTINGS_TOTAL]) - visited}
+        # normaliser: the exact scores from below; every pruned place scores below the final
+        # theta (its bound was below the theta of its time), so at most n_pruned * exp(theta)
+        # more from above
+        exact = fs[FS_EX_MAX] + math.log(fs[FS_EX_SUM]) if n_scored else -np.inf
+        upper = exact
+        if n > n_scored:
+            upper = float(np.logaddexp(exact, math.log(n - n_scored) + fs[FS_THETA]
+                                       + fs[FS_TOL]))
         return top_ids, top_scores, stats, (float(exact), float(upper))
 
     def _top_k(self, ids, scores, k):
@@ -635,9 +685,13 @@ class PrunedSearch:
     fell_back : bool
         The bounds could not decide, and the exhaustive search ran for this query.
     stats : dict
-        ``places_scored``, ``places_pruned``, ``blocks_skipped``, ``lists_visited``,
-        ``lists``, ``postings_visited``, ``postings_skipped``, ``checkpoints`` of the pruned
-        pass, and ``fell_back``.
+        Of the pruned pass: ``places_scored`` (exactly, ``places_seeded`` of them before
+        the first window to seed the threshold), ``places_pruned`` (never scored),
+        ``windows`` (of place ids), ``windows_skipped`` (whole) and ``windows_dense`` (all
+        lists visited: a default alone could reach the threshold), ``candidates`` (bounds
+        that reached the threshold), ``segments_visited`` ((list, window) pieces
+        accumulated), ``lists`` (the query's), ``postings_visited`` and
+        ``postings_skipped``; and ``fell_back``.
     """
 
     places: np.ndarray
@@ -969,9 +1023,10 @@ class FabMap2(PlaceMap):
         k : int >= 0
         method : {"exact", "pruned"}, default="exact"
             ``"exact"`` visits every posting of the query's words; ``"pruned"`` (MaxScore
-            dynamic pruning, ALGORITHMS.md section 19) skips the places and posting lists
-            that provably cannot enter the top k. Both return the same places and scores
-            (``tests/test_fabmap2_topk.py``); pruning pays on large maps
+            dynamic pruning over windows of place ids, ALGORITHMS.md section 19,
+            :mod:`fabplace._kernels.topk`) skips the places and posting segments that
+            provably cannot enter the top k. Both return the same places and scores
+            (``tests/test_fabmap2_topk.py``); pruning pays from about 10k places on
             (``benchmarks/results/fabmap2_topk.json``).
 
         Returns
@@ -1011,10 +1066,10 @@ class FabMap2(PlaceMap):
 
         Notes
         -----
-        Places pruned have a score <= the bound that pruned them, so the pruned mass is at
-        most ``n_pruned_touched * exp(max bound) + exp(rest) * sum(exp(default_i))``, where
-        ``rest`` is what the posting lists not visited can add; this bounds the normaliser
-        from above, and the places scored bound it from below.
+        A place is pruned only when an upper bound of its score is below the k-th best
+        score of its time, so every pruned place scores below the final k-th best score
+        ``theta``: the pruned mass is at most ``n_pruned * exp(theta)``, which bounds the
+        normaliser from above; the places scored bound it from below.
         """
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             raise ValueError(f"k must be an integer >= 1, got {k!r}")
@@ -1025,7 +1080,7 @@ class FabMap2(PlaceMap):
             threshold = float(threshold)
         Z = self.check_observation(z)
         ids, scores, stats, (lo, hi) = self._index.pruned(Z[0], int(k))
-        new = float(self._new_place(Z)[0])
+        new = float(self._new_place_one(Z[0]))  # the bits of _new_place, without its overhead
         lo, hi = float(np.logaddexp(lo, new)), float(np.logaddexp(hi, new))
         post = _posterior_bounds(scores, lo, hi)
         fell_back = False
@@ -1143,6 +1198,20 @@ class FabMap2(PlaceMap):
             fm._train_index = tix
             fm._training_indices = idx
         return fm
+
+
+def _default_codes(d, dq_lo, dq_step):
+    """One-byte upper bounds of the defaults ``d`` (float array): codes c with
+    ``d <= dq_lo + c * dq_step`` up to rounding (``ceil``, 0 at least), 255 (no bound) when
+    that would need more than 254."""
+    x = np.ceil((d - dq_lo) / dq_step)
+    return np.where(x > 254, 255, np.maximum(x, 0)).astype(np.uint8)
+
+
+def _default_code(d, dq_lo, dq_step):
+    """:func:`_default_codes` of one float (the online add's path, without numpy)."""
+    x = math.ceil((d - dq_lo) / dq_step)
+    return 255 if x > 254 else max(x, 0)
 
 
 def _check_k(k):

@@ -1,25 +1,40 @@
-"""Exact top-k FAB-MAP 2.0 with dynamic pruning (MaxScore; ALGORITHMS.md section 19).
+"""Exact top-k FAB-MAP 2.0 with dynamic pruning (ALGORITHMS.md section 19).
 
 A place's score is ``default_i + sum_t w_t [i in list t]`` over the query's (word, delta)
 pairs (:func:`fabplace._kernels.inverted._query_terms`): every posting of list t contributes
-the same ``w_t``, so a list's only useful upper bound is ``max(w_t, 0)`` (a per-block maximum
-over a list would equal it in every block that holds a posting). What varies per place is the
-default, bounded per block of ``bsize`` consecutive place ids.
+the same ``w_t``, so a list's only useful upper bound is ``u_t = max(w_t, 0)``. What varies
+per place is the default, bounded per block of ``bsize`` consecutive place ids and, per
+place, by a one-byte code (``default_i <= dq_lo + dcode[i] * dq_step``).
 
-The kernel visits whole lists, most valuable first (largest ``max(w_t, 0)``), adding each
-list's ``w_t`` to a partial score ``acc`` of the places it touches (term at a time, as the
-exhaustive path does). Once the lists not yet visited can add at most ``S`` (the sum of their
-positive weights), a place still untouched scores at most ``default_i + S`` and a touched one
-``default_i + acc_i + S``; places whose bound is below the k-th best exact score so far
-(``theta``) cannot enter the top k and are never scored. The others are scored exactly from
-the forward index (their words), summing their terms in the exhaustive path's order so the
-scores have the same bits. Where to stop visiting lists is a cost estimate: the next list's
-postings against the places that would still need an exact score.
+MaxScore over windows of place ids. Posting lists are sorted by place id, so a forward-only
+cursor cuts each list into one segment per window. The lists are ranked by ``u_t``,
+ascending, with prefix sums ``P``; with ``theta`` the k-th best exact score so far, the lists
+``asc[:e]`` add at most ``P[e]`` to any place. Per window:
+
+1. choose ``e``: at most the largest one with ``D + P[e] < theta`` (``D`` the window's largest
+   default: the places in none of the other, "essential", lists then cannot reach theta),
+   and at most what the previous windows needed (below);
+2. accumulate the essential segments into a window-sized accumulator, a branch-free scatter
+   that stays in cache however scattered a rare word's postings are over the map (the point
+   of the windows: one such list visited over the whole map costs a cache miss a posting);
+3. scan the window for candidates, the places whose bound ``default + acc + P[e]`` reaches
+   theta, reading the one-byte default codes (block by block: most blocks have none);
+4. tighten the candidates' bounds with the next lists (largest ``u`` first) while a list's
+   segment costs less than scoring the candidates (``exact_cost`` postings a place); the
+   ``e`` reached is the next window's starting point (plus one when nothing needed it);
+5. score the survivors exactly from the forward index, in the exhaustive path's summation
+   order, so the scores have the same bits, and raise theta.
+
+Any ``e`` is correct (step 3 bounds every place of the window with its own default); ``e``
+only trades postings against candidates. Theta is seeded before the first window by scoring
+a few places of the highest-``u`` lists (rare words, which the best places share), and the
+windows grow from ``first_window``: the first ones, with theta still low, have many
+candidates.
 
 Bounds carry a tolerance ``tol`` for rounding (partial sums are formed in another order than
 the exact scores), so a place is pruned only when its bound is below ``theta - tol``; ties with
 the k-th score are always scored, and they break to the lower place id as in the exhaustive
-path.
+path. Every pruned place scores below the final theta, which bounds the normaliser.
 """
 
 import math
@@ -29,23 +44,22 @@ import numpy as np
 from . import jit
 
 # index of each counter in the ``stats`` output (kept in step with fabplace.fabmap2)
-ST_SCORED = 0  # places scored exactly
-ST_PRUNED_TOUCHED = 1  # touched by a visited list, pruned by their bound
-ST_PRUNED_UNTOUCHED = 2  # never touched, pruned by their bound
-ST_BLOCKS_SKIPPED = 3  # default blocks skipped whole (untouched places not even looked at)
-ST_LISTS_VISITED = 4
-ST_POSTINGS_VISITED = 5
-ST_POSTINGS_SKIPPED = 6
-ST_CHECKPOINTS = 7
-N_STATS = 8
-# ``fstats`` output: exact-score logsumexp parts and the bounds of the pruned places
+ST_SCORED = 0  # places scored exactly (seeds included)
+ST_SEEDED = 1  # places scored before the first window, to seed theta
+ST_CANDIDATES = 2  # places whose bound reached theta after their window's lists
+ST_WINDOWS_DENSE = 3  # a default alone may reach theta: every list is essential
+ST_WINDOWS = 4
+ST_WINDOWS_SKIPPED = 5  # max default + every list's bound below theta: pruned unseen
+ST_SEGMENTS_VISITED = 6  # (list, window) segments accumulated
+ST_POSTINGS_VISITED = 7
+ST_POSTINGS_TOTAL = 8  # of the query's lists (the exhaustive path visits them all)
+N_STATS = 9
+# ``fstats`` output: exact-score logsumexp parts and the final theta
 FS_EX_MAX = 0  # max of the exact scores (-inf if none)
 FS_EX_SUM = 1  # sum of exp(score - max) over the exact scores
-FS_PRUNED_MAX = 2  # an upper bound of the pruned touched places' scores (-inf if none)
-FS_REST = 3  # S: the most the unvisited lists can add
-FS_REST_NEG = 4  # the least they can add (sum of their negative weights)
-N_FSTATS = 5
-
+FS_THETA = 2  # the k-th best score (every pruned place scores below it)
+FS_TOL = 3  # the bounds' rounding tolerance
+N_FSTATS = 4
 
 
 def _better(s1, i1, s2, i2):
@@ -110,21 +124,40 @@ def _exact_score(i, ws, defaults, fwd_indptr, fwd_indices, ext_head, ext_pool, t
     return defaults[i] + acc
 
 
-def _pruned_top_k(qs, ws, m, order, start, count, pool, defaults, n, fwd_indptr, fwd_indices,
-                  ext_head, ext_pool, by_default, valid, tpos, tbuf, acc, mark, touched, cand,
-                  exbuf, blockmax, bsorted, bsize, k, dense_order, tol, exact_cost,
-                  top_ids, top_scores, stats, fstats):
-    """Exact top-k of one query with MaxScore pruning (see the module docstring).
+def _first_at_least(pool, a, end, x):
+    """First position p in ``[a, end]`` with ``p == end or pool[p] >= x``, for ``pool[a:end]``
+    increasing: galloping from a (cost O(log of the distance moved))."""
+    if a >= end or pool[a] >= x:
+        return a
+    lo = a  # pool[lo] < x
+    step = 1
+    while lo + step < end and pool[lo + step] < x:
+        lo += step
+        step *= 2
+    hi = min(lo + step, end)  # hi == end or pool[hi] >= x
+    while hi - lo > 1:
+        mid = (lo + hi) // 2
+        if pool[mid] < x:
+            lo = mid
+        else:
+            hi = mid
+    return hi
+
+
+def _pruned_top_k(qs, ws, m, start, count, pool, defaults, n, fwd_indptr, fwd_indices,
+                  ext_head, ext_pool, by_default, valid, blockmax, bsize, dcode, dq_lo, dq_step,
+                  window, first_window, seed_budget,
+                  tpos, tbuf, mark, accw, candw, cur, exbuf, k, dense_min, rel_tol,
+                  default_absmax, exact_cost, top_ids, top_scores, stats, fstats):
+    """Exact top-k of one query by MaxScore over windows of place ids (module docstring).
 
     Parameters
     ----------
     qs : ndarray of int64, shape (>= m,); ws : ndarray of float64, shape (>= m,)
         The query's (word, delta) pairs, in the exhaustive path's order; each word once.
     m : int
-    order : ndarray of int64, shape (m,)
-        The pairs in visiting order (largest ``max(w, 0)`` first).
     start, count : ndarray of int64, shape (V,); pool : ndarray of int32
-        Posting lists (any order within a list).
+        Posting lists, each sorted by place id (increasing).
     defaults : ndarray of float64, shape (>= n,)
     n : int
         Number of places (>= 1).
@@ -134,36 +167,46 @@ def _pruned_top_k(qs, ws, m, order, start, count, pool, defaults, n, fwd_indptr,
         Words ORed in later: ``ext_pool[h]`` words follow ``h = ext_head[i]`` (-1: none).
     by_default : ndarray of int64; valid : ndarray of uint8, shape (>= n,)
         Places by decreasing default at some earlier time, and whether each one's default
-        is still the one it was sorted by: a heuristic seed of ``theta`` when the visited
-        lists touched fewer than k places (any order is correct, only slower).
+        is still the one it was sorted by: fills the top k before the first window when the
+        seed lists hold fewer than k places (any order is correct).
+    blockmax : ndarray of float64, shape (>= ceil(n / bsize),)
+        An upper bound of the defaults of each block of ``bsize`` place ids.
+    bsize : int
+    dcode : ndarray of uint8, shape (>= n,); dq_lo, dq_step : float
+        Coarse upper bounds of the defaults: ``default_i <= dq_lo + dcode[i] * dq_step``
+        (up to rounding), 255 meaning none; the candidate scan reads them (one byte a
+        place) instead of the defaults (eight).
+    window, first_window : int
+        Place ids per window (>= 1; a few thousand keep the accumulator in cache), and in
+        the first window (the sizes double from it up to ``window``).
+    seed_budget : int
+        Places scored exactly before the first window (at least k are).
     tpos : ndarray of int64, shape (V,)
         Scratch, all -1 on entry and on return.
     tbuf : ndarray of int64, shape (>= m,)
         Scratch.
-    acc : ndarray of float64, shape (>= n,)
-        Scratch (partial scores of touched places).
     mark : ndarray of uint8, shape (>= n,)
-        Scratch, all 0 on entry and on return (1 touched, 2 scored exactly, 3 candidate of
-        phase 2, 4 candidate of phase 1).
-    touched, cand : ndarray of int32, shape (>= n,)
-        Scratch.
+        Scratch, all 0 on entry and on return (2 marks the seeds while the kernel runs).
+    accw : ndarray of float64, shape (>= window,)
+        Scratch, all 0.0 on entry and on return (partial scores in the window).
+    candw : ndarray of int32, shape (>= window,)
+        Scratch (the window's candidates).
+    cur : ndarray of int64, shape (>= m,)
+        Scratch (the lists' cursors).
     exbuf : ndarray of float64, shape (>= n,)
         Scratch (the exact scores).
-    blockmax : ndarray of float64, shape (>= ceil(n / bsize),)
-        An upper bound of the defaults of each block of ``bsize`` place ids.
-    bsorted : ndarray of float64
-        Block maxima in decreasing order, possibly stale: only the stopping estimate uses it.
-    bsize : int
     k : int
         1 <= k <= n.
-    dense_order : bool
-        Sum exact scores as the exhaustive path's dense branch does.
-    tol : float
-        Rounding tolerance of the bounds (> 0).
+    dense_min : int
+        The exhaustive path scores every place directly (its dense branch, which sums in
+        another order) when ``n >= dense_min`` and the query's lists hold >= n // 2
+        postings; exact scores here are summed the same way.
+    rel_tol, default_absmax : float
+        The bounds' rounding tolerance is ``rel_tol * (1 + sum |w| + default_absmax)``
+        (``default_absmax`` >= every |default|).
     exact_cost : float
-        What scoring one place exactly costs, in postings visited: the exchange rate of the
-        stopping rules (a posting is a near-sequential write, an exact score a few cache
-        misses on the forward index).
+        What scoring one place exactly costs, in postings visited: when tightening the
+        candidates' bounds with one more list stops paying.
     top_ids : ndarray of int64, shape (k,); top_scores : ndarray of float64, shape (k,)
         Output, best first (ties: lower id first).
     stats : ndarray of int64, shape (N_STATS,); fstats : ndarray of float64, shape (N_FSTATS,)
@@ -176,184 +219,151 @@ def _pruned_top_k(qs, ws, m, order, start, count, pool, defaults, n, fwd_indptr,
     """
     for a in range(N_STATS):
         stats[a] = 0
-    suf = np.zeros(m + 1)
-    sneg = np.zeros(m + 1)
-    for j in range(m - 1, -1, -1):
-        w = ws[order[j]]
-        suf[j] = suf[j + 1] + max(w, 0.0)
-        sneg[j] = sneg[j + 1] + min(w, 0.0)
+    u = np.empty(m)
+    total = 0
+    wabs = 0.0
     for t in range(m):
+        u[t] = max(ws[t], 0.0)
         tpos[qs[t]] = t
-    n_blocks = (n + bsize - 1) // bsize
-    nh = 0
-    n_t = 0
-    n_ex = 0
-    theta = -math.inf
-    # phase 1: visit lists (touching new places) until the untouched places left to score
-    # (those in blocks whose default bound + what the other lists can add reaches theta)
-    # cost less than the next list. Candidates (mark 4) are collected as the lists are
-    # visited: a touched place whose bound d + acc + (what later lists can add) reaches
-    # theta when its acc last changed; one that never did is pruned (theta only grows).
-    stop1 = m
-    last_check = 0
-    n_c = 0
+        total += count[qs[t]]
+        wabs += abs(ws[t])
+    stats[ST_POSTINGS_TOTAL] = total
+    dense_order = n >= dense_min and total >= n // 2
+    tol = rel_tol * (1.0 + wabs + default_absmax)
+    fstats[FS_TOL] = tol
+    asc = np.argsort(u, kind="mergesort")  # lists by increasing upper bound
+    pref = np.empty(m + 1)  # pref[e] = sum of the e smallest upper bounds
+    pref[0] = 0.0
     for j in range(m):
-        q = qs[order[j]]
-        c = count[q]
-        if j > 0 and n_t > 0 and n_t >= 2 * last_check:
-            # refresh theta: score the k best candidates by partial score (all touched ones
-            # until theta is known); the candidate list has doubled since the last time
-            last_check = n_t
-            stats[ST_CHECKPOINTS] += 1
-            if nh < k:
-                nh, n_ex = _score_best_jit(touched, n_t, 1, k, ws, defaults, acc, mark,
-                                           fwd_indptr, fwd_indices, ext_head, ext_pool, tpos,
-                                           tbuf, dense_order, exbuf, n_ex, top_ids,
-                                           top_scores, nh)
-                if nh == k:  # theta is known from now on: collect the candidates so far
-                    theta = top_scores[k - 1]
-                    for a in range(n_t):
-                        i = touched[a]
-                        if mark[i] == 1 and defaults[i] + acc[i] + suf[j] >= theta - tol:
-                            mark[i] = 4
-                            cand[n_c] = i
-                            n_c += 1
-            else:
-                nh, n_ex = _score_best_jit(cand, n_c, 4, k, ws, defaults, acc, mark,
-                                           fwd_indptr, fwd_indices, ext_head, ext_pool, tpos,
-                                           tbuf, dense_order, exbuf, n_ex, top_ids,
-                                           top_scores, nh)
-                theta = top_scores[k - 1]
-                n_c = _filter_candidates_jit(cand, n_c, 4, defaults, acc, mark,
-                                             theta - suf[j] - tol)
-        if nh == k:
-            nb = _count_at_least_jit(bsorted, theta - suf[j] - tol)
-            # an untouched place in a block that is not skipped costs a sequential check
-            if nb * bsize <= c:
-                stop1 = j
-                break
-        s0 = start[q]
-        w = ws[order[j]]
-        lim = theta - suf[j + 1] - tol if nh == k else math.inf
-        for jj in range(s0, s0 + c):
-            i = pool[jj]
-            mk = mark[i]
-            if mk == 0:
-                mark[i] = 1
-                touched[n_t] = i
-                n_t += 1
-                acc[i] = w
-                mk = 1
-            else:
-                acc[i] += w  # also for places already scored: harmless, never read again
-            if mk == 1 and defaults[i] + acc[i] >= lim:
-                mark[i] = 4
-                cand[n_c] = i
-                n_c += 1
-        stats[ST_LISTS_VISITED] += 1
-        stats[ST_POSTINGS_VISITED] += c
-    rest1 = suf[stop1]
-    if nh < k and n_t > 0:  # theta still unknown: every touched place is a candidate
-        for a in range(n_t):
-            i = touched[a]
-            if mark[i] == 1:
-                mark[i] = 4
-                cand[n_c] = i
-                n_c += 1
-    elif n_c > 0:  # score the best candidates, then keep those whose bound reaches theta
-        nh, n_ex = _score_best_jit(cand, n_c, 4, k, ws, defaults, acc, mark, fwd_indptr,
-                                   fwd_indices, ext_head, ext_pool, tpos, tbuf, dense_order,
-                                   exbuf, n_ex, top_ids, top_scores, nh)
-        theta = top_scores[k - 1]
-        n_c = _filter_candidates_jit(cand, n_c, 4, defaults, acc, mark, theta - rest1 - tol)
-    for a in range(n_c):
-        mark[cand[a]] = 3
-    # phase 2: visit more lists for the candidates only, while that is cheaper than
-    # scoring them; each list tightens their bounds
-    j = stop1
-    while j < m and n_c > 0 and nh == k:
-        q = qs[order[j]]
-        c = count[q]
-        if n_c * exact_cost <= c:
+        pref[j + 1] = pref[j] + u[asc[j]]
+    e_min = 0  # lists that cannot raise a score (w <= 0) are never visited
+    while e_min < m and u[asc[e_min]] == 0.0:
+        e_min += 1
+    nh = 0
+    n_ex = 0
+    # seed theta: the places of the highest-bound lists first (rare words, shared by the best
+    # places), then the best defaults, until k places and the budget are scored
+    seeds = np.empty(max(seed_budget, 0) + 2 * k, dtype=np.int64)
+    n_seed = 0
+    for j in range(m - 1, e_min - 1, -1):
+        if n_seed >= seed_budget and nh == k:
             break
-        w = ws[order[j]]
-        for jj in range(start[q], start[q] + c):
+        q = qs[asc[j]]
+        for jj in range(start[q], start[q] + count[q]):
+            if n_seed >= seed_budget and nh == k:
+                break
             i = pool[jj]
-            if mark[i] == 3:
-                acc[i] += w
-        stats[ST_LISTS_VISITED] += 1
-        stats[ST_POSTINGS_VISITED] += c
-        j += 1
-        kept = 0
-        for a in range(n_c):
-            i = cand[a]
-            if defaults[i] + acc[i] + suf[j] < theta - tol:
-                mark[i] = 1  # pruned
-            else:
-                cand[kept] = i
-                kept += 1
-        n_c = kept
-    stop2 = j
-    for jj in range(stop2, m):
-        stats[ST_POSTINGS_SKIPPED] += count[qs[order[jj]]]
-    for a in range(n_c):
-        i = cand[a]
-        s = _exact_score_jit(i, ws, defaults, fwd_indptr, fwd_indices, ext_head, ext_pool,
-                             tpos, tbuf, dense_order)
-        mark[i] = 2
-        exbuf[n_ex] = s
-        n_ex += 1
-        nh = _heap_insert_jit(top_ids, top_scores, nh, k, s, i)
-        if nh == k:
-            theta = top_scores[k - 1]
-    rest = rest1  # what an untouched place can gain: lists after phase 1
-    # untouched places: bound by their block's default, then by their own
-    n_extra = 0
-    if nh < k:  # seed theta with the best defaults, so the blocks below can be skipped
+            if mark[i] != 0:
+                continue
+            s = _exact_score_jit(i, ws, defaults, fwd_indptr, fwd_indices, ext_head, ext_pool,
+                                 tpos, tbuf, dense_order)
+            mark[i] = 2
+            seeds[n_seed] = i
+            n_seed += 1
+            exbuf[n_ex] = s
+            n_ex += 1
+            nh = _heap_insert_jit(top_ids, top_scores, nh, k, s, i)
+    if nh < k:
         for a in range(by_default.size):
             i = by_default[a]
             if valid[i] == 0 or mark[i] != 0:
                 continue
-            s = _exact_score_jit(i, ws, defaults, fwd_indptr, fwd_indices, ext_head,
-                                 ext_pool, tpos, tbuf, dense_order)
+            s = _exact_score_jit(i, ws, defaults, fwd_indptr, fwd_indices, ext_head, ext_pool,
+                                 tpos, tbuf, dense_order)
             mark[i] = 2
-            touched[n_t + n_extra] = i
-            n_extra += 1
+            seeds[n_seed] = i
+            n_seed += 1
             exbuf[n_ex] = s
             n_ex += 1
             nh = _heap_insert_jit(top_ids, top_scores, nh, k, s, i)
             if nh == k:
-                theta = top_scores[k - 1]
                 break
-    for b in range(n_blocks):
-        lo = b * bsize
-        hi = min(n, lo + bsize)
-        if nh == k and blockmax[b] + rest < theta - tol:
-            stats[ST_BLOCKS_SKIPPED] += 1
+    stats[ST_SEEDED] = n_seed
+    stats[ST_WINDOWS] = 0
+    for t in range(m):
+        cur[t] = start[qs[t]]
+    # windows grow from first_window to window: the first ones, with theta still low,
+    # have many candidates
+    wsize = max(1, min(window, first_window))
+    e_target = m
+    hi = 0
+    while hi < n:
+        lo = hi
+        hi = min(n, lo + wsize)
+        wsize = min(window, 2 * wsize)
+        stats[ST_WINDOWS] += 1
+        dmax = -math.inf
+        for b in range(lo // bsize, (hi - 1) // bsize + 1):
+            if blockmax[b] > dmax:
+                dmax = blockmax[b]
+        lim = top_scores[k - 1] - tol if nh == k else -math.inf
+        if dmax + pref[m] < lim:  # no place of the window can reach theta
+            stats[ST_WINDOWS_SKIPPED] += 1
             continue
-        for i in range(lo, hi):
-            if mark[i] != 0:
+        # the split: the largest e with dmax + pref[e] < lim (pref[e_min] = 0); none when a
+        # default alone may reach theta, then e = e_min
+        e = e_min
+        split = dmax < lim
+        if split:
+            while e < m and dmax + pref[e + 1] < lim:
+                e += 1
+            # and about the lists the previous windows ended up visiting (windows are
+            # alike): with few candidates left, the scan below skips most blocks
+            e = min(e, e_target)
+        else:
+            stats[ST_WINDOWS_DENSE] += 1
+        e0 = e
+        # accumulate the essential segments into the window (in cache)
+        for j in range(e, m):
+            t = asc[j]
+            q = qs[t]
+            end = start[q] + count[q]
+            a0 = _first_at_least_jit(pool, cur[t], end, lo)
+            b0 = _first_at_least_jit(pool, a0, end, hi)
+            _scatter_jit(pool, a0, b0, lo, accw, ws[t])
+            cur[t] = b0
+            stats[ST_POSTINGS_VISITED] += b0 - a0
+            stats[ST_SEGMENTS_VISITED] += 1
+        base = pref[e]
+        # candidates: the places whose bound default + acc + pref[e] reaches theta, by the
+        # defaults' coarse bounds (exact ones at the end)
+        n_c = _scan_window_jit(accw, dcode, dq_lo, dq_step, lo, hi, bsize, lim - base, candw)
+        # tighten the candidates' bounds with the next lists (largest bound first) while a
+        # list's segment costs less than scoring the candidates
+        while n_c > 0 and e > e_min:
+            t = asc[e - 1]
+            q = qs[t]
+            end = start[q] + count[q]
+            a0 = _first_at_least_jit(pool, cur[t], end, lo)
+            b0 = _first_at_least_jit(pool, a0, end, hi)
+            cur[t] = b0
+            if n_c * exact_cost <= b0 - a0:
+                break
+            _scatter_jit(pool, a0, b0, lo, accw, ws[t])
+            stats[ST_POSTINGS_VISITED] += b0 - a0
+            stats[ST_SEGMENTS_VISITED] += 1
+            e -= 1
+            base = pref[e]
+            n_c = _filter_coarse_jit(candw, n_c, accw, dcode, dq_lo, dq_step, lo, lim - base)
+        if split:  # no list needed tightening: try one list fewer next time
+            e_target = e0 + 1 if e == e0 else e
+        stats[ST_CANDIDATES] += n_c
+        for a in range(n_c):
+            li = candw[a]
+            i = lo + li
+            if mark[i] != 0:  # a seed: scored already
                 continue
-            if nh == k and defaults[i] + rest < theta - tol:
-                continue
-            s = _exact_score_jit(i, ws, defaults, fwd_indptr, fwd_indices, ext_head,
-                                 ext_pool, tpos, tbuf, dense_order)
-            mark[i] = 2
-            touched[n_t + n_extra] = i
-            n_extra += 1
+            if nh == k and defaults[i] + accw[li] + base < top_scores[k - 1] - tol:
+                continue  # theta rose since the candidate was taken
+            s = _exact_score_jit(i, ws, defaults, fwd_indptr, fwd_indices, ext_head, ext_pool,
+                                 tpos, tbuf, dense_order)
             exbuf[n_ex] = s
             n_ex += 1
             nh = _heap_insert_jit(top_ids, top_scores, nh, k, s, i)
-            if nh == k:
-                theta = top_scores[k - 1]
+        accw[: hi - lo] = 0.0
     stats[ST_SCORED] = n_ex
-    stats[ST_PRUNED_UNTOUCHED] = n - n_t - n_extra
-    # reset the scratch; the touched places left at mark 1 were pruned, each with a bound
-    # below the theta of its time, so below the final theta
-    for a in range(n_t + n_extra):
-        if mark[touched[a]] == 1:
-            stats[ST_PRUNED_TOUCHED] += 1
-        mark[touched[a]] = 0
+    for a in range(n_seed):
+        mark[seeds[a]] = 0
     for t in range(m):
         tpos[qs[t]] = -1
     mx = -math.inf
@@ -366,66 +376,60 @@ def _pruned_top_k(qs, ws, m, order, start, count, pool, defaults, n, fwd_indptr,
             tot += math.exp(exbuf[a] - mx)
     fstats[FS_EX_MAX] = mx
     fstats[FS_EX_SUM] = tot
-    fstats[FS_PRUNED_MAX] = theta if stats[ST_PRUNED_TOUCHED] > 0 else -math.inf
-    fstats[FS_REST] = rest
-    fstats[FS_REST_NEG] = sneg[stop1]
+    fstats[FS_THETA] = top_scores[k - 1]
     return nh
 
 
-def _score_best(ids, n_ids, want, k, ws, defaults, acc, mark, fwd_indptr, fwd_indices,
-                ext_head, ext_pool, tpos, tbuf, dense_order, exbuf, n_ex, top_ids, top_scores,
-                nh):
-    """Score exactly the (up to) k places of ``ids[:n_ids]`` with ``mark == want`` and the
-    best partial scores ``defaults + acc`` (they get mark 2); insert them in the top-k.
+def _scatter(pool, a0, b0, lo, accw, w):
+    """``accw[pool[j] - lo] += w`` for j in [a0, b0) (every ``pool[j] - lo`` in range).
 
-    Returns (nh, n_ex).
+    Unsigned indices: numba then drops its negative-index wraparound, a third of the
+    loop's instructions."""
+    ulo = np.uint64(lo)
+    for jj in range(np.uint64(a0), np.uint64(b0)):
+        accw[np.uint64(pool[jj]) - ulo] += w
+
+
+def _scan_window(accw, dcode, dq_lo, dq_step, lo, hi, bsize, lim2, candw):
+    """The places i in [lo, hi) whose coarse bound ``dq_lo + dcode[i] * dq_step + accw[i - lo]``
+    reaches ``lim2`` (or without a coarse bound, ``dcode[i] == 255``) into ``candw`` (as
+    ``i - lo``, increasing); returns how many.
+
+    One byte a place instead of the eight of the defaults. Block by block (``bsize`` ids): a
+    count first (vectorised: no stores), then, in the few blocks with a hit, a branch-free
+    compaction. Unsigned indices: numba then drops its negative-index wraparound code.
     """
-    best = np.empty(k, dtype=np.int64)
-    keys = np.empty(k, dtype=np.float64)
-    nk = 0
-    for a in range(n_ids):
-        i = ids[a]
-        if mark[i] == want:
-            nk = _heap_insert_jit(best, keys, nk, k, defaults[i] + acc[i], i)
-    for a in range(nk):
-        i = best[a]
-        s = _exact_score_jit(i, ws, defaults, fwd_indptr, fwd_indices, ext_head, ext_pool,
-                             tpos, tbuf, dense_order)
-        mark[i] = 2
-        exbuf[n_ex] = s
-        n_ex += 1
-        nh = _heap_insert_jit(top_ids, top_scores, nh, k, s, i)
-    return nh, n_ex
+    qlim = lim2 - dq_lo
+    ulo = np.uint64(lo)
+    n_c = 0
+    for b in range(lo // bsize, (hi - 1) // bsize + 1):
+        l0 = np.uint64(max(lo, b * bsize) - lo)
+        l1 = np.uint64(min(hi, (b + 1) * bsize) - lo)
+        hit = 0
+        for li in range(l0, l1):
+            c = dcode[ulo + li]
+            hit += (accw[li] + c * dq_step >= qlim) | (c == 255)
+        if hit == 0:
+            continue
+        for li in range(l0, l1):
+            c = dcode[ulo + li]
+            candw[n_c] = li
+            n_c += (accw[li] + c * dq_step >= qlim) | (c == 255)
+    return n_c
 
 
-def _filter_candidates(cand, n_c, want, defaults, acc, mark, lim):
-    """Keep the places of ``cand[:n_c]`` with ``mark == want`` and ``defaults + acc >= lim``
-    (in order); the others with ``mark == want`` go back to mark 1 (pruned). Returns the
-    number kept."""
+def _filter_coarse(candw, n_c, accw, dcode, dq_lo, dq_step, lo, lim2):
+    """Keep the candidates of ``candw[:n_c]`` whose coarse bound still reaches ``lim2``
+    (as :func:`_scan_window`), in order; returns how many."""
+    qlim = lim2 - dq_lo
+    ulo = np.uint64(lo)
     kept = 0
     for a in range(n_c):
-        i = cand[a]
-        if mark[i] != want:
-            continue
-        if defaults[i] + acc[i] >= lim:
-            cand[kept] = i
-            kept += 1
-        else:
-            mark[i] = 1
+        li = np.uint64(candw[a])
+        c = dcode[ulo + li]
+        candw[kept] = li
+        kept += (accw[li] + c * dq_step >= qlim) | (c == 255)
     return kept
-
-
-def _count_at_least(desc, x):
-    """How many entries of the decreasing array ``desc`` are >= x (binary search)."""
-    lo = 0
-    hi = desc.size
-    while lo < hi:
-        mid = (lo + hi) // 2
-        if desc[mid] >= x:
-            lo = mid + 1
-        else:
-            hi = mid
-    return lo
 
 
 def _block_maxima(defaults, n, bsize, out):
@@ -441,11 +445,38 @@ def _block_maxima(defaults, n, bsize, out):
     return n_blocks
 
 
+def _insert_sorted(pool, start, count, words, place):
+    """Insert ``place`` into each list of ``words``, keeping the lists sorted by place id.
+
+    Each list must have room for one more posting (``count < capacity``) and not hold the
+    place yet. Moves the list's tail by one: O(list length), like the exhaustive path's
+    visit of that list.
+    """
+    for a in range(words.size):
+        q = words[a]
+        s = start[q]
+        c = count[q]
+        lo = s
+        hi = s + c
+        while lo < hi:  # first posting > place
+            mid = (lo + hi) // 2
+            if pool[mid] < place:
+                lo = mid + 1
+            else:
+                hi = mid
+        for j in range(s + c, lo, -1):
+            pool[j] = pool[j - 1]
+        pool[lo] = place
+        count[q] = c + 1
+
+
 _better_jit = jit(_better)
 _heap_insert_jit = jit(_heap_insert)
 _exact_score_jit = jit(_exact_score)
+_first_at_least_jit = jit(_first_at_least)
 _pruned_top_k_jit = jit(_pruned_top_k)
 _block_maxima_jit = jit(_block_maxima)
-_score_best_jit = jit(_score_best)
-_filter_candidates_jit = jit(_filter_candidates)
-_count_at_least_jit = jit(_count_at_least)
+_scatter_jit = jit(_scatter)
+_scan_window_jit = jit(_scan_window)
+_filter_coarse_jit = jit(_filter_coarse)
+_insert_sorted_jit = jit(_insert_sorted)
