@@ -11,7 +11,7 @@ from __future__ import annotations
 __all__ = [
     "VARIANTS", "NEW_PLACE_MODELS", "EXTRACTORS", "DESCRIPTORS", "BINARIZATION_MODES",
     "VOCABULARY_ALGORITHMS", "CLUSTER_METHODS", "METRICS", "BASELINES", "BAD_IMAGE_POLICIES",
-    "CONTRAST_MODES",
+    "CONTRAST_MODES", "KEYPOINT_MODES",
 ]
 
 #: FAB-MAP inference variants (:func:`fabplace.maps.make_map`).
@@ -20,6 +20,8 @@ VARIANTS = ("fabmap1", "fabmap2", "lut", "fbo")
 NEW_PLACE_MODELS = ("mean_field", "sampled")
 #: Local feature extractors (:data:`fabplace.features.EXTRACTORS`).
 EXTRACTORS = ("sift", "orb")
+#: Where local keypoints come from (:data:`fabplace.features.KEYPOINT_MODES`).
+KEYPOINT_MODES = ("detect", "grid", "auto")
 #: Whole-image descriptors (:data:`fabplace.descriptors.DESCRIPTORS`).
 DESCRIPTORS = ("colour", "edge", "edge_slices", "gist", "gist_panoramic", "gist_paya", "hog",
                "hog_perspective", "fs", "thumbnail")

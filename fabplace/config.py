@@ -160,6 +160,17 @@ SCHEMA: dict[str, Any] = {
         "max_side": Option("int", 1600, "working resolution: images whose longer side exceeds this are "
                            "shrunk to it before extraction (0 = no limit)", low=0),
     },
+    "words": {
+        # none = the encoder's own setting (hard unless it was saved with multiple assignment);
+        # the choices are fabplace.assignment.ASSIGNMENTS (tests/test_soft_assignment.py)
+        "assignment": Option("str", None, "descriptor -> words: hard (nearest word) or multiple "
+                             "(k nearest; none = the encoder's own)", choices=("hard", "multiple"),
+                             nullable=True),
+        "k": Option("int", None, "multiple assignment: words per descriptor (none = the encoder's own)",
+                    low=1, high=16, nullable=True),
+        "ratio": Option("float", None, "multiple assignment: keep the j-th word only if d_j <= ratio d_1 "
+                        "(none = the encoder's own)", low=1.0, nullable=True),
+    },
     "random_state": Option("int", 0, "seed of every random step", low=0),
 }
 

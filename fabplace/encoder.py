@@ -49,6 +49,7 @@ from .images import DEFAULT_MAX_SIDE, ImageInfo, as_image, as_rgb, check_max_sid
 from .io import HeaderParams, load_npz, save_npz
 from .progress import progress_bar
 from .threads import limit_threads
+from .assignment import AssignmentRule
 from .vocabulary import Vocabulary
 
 logger = logging.getLogger(__name__)
@@ -485,6 +486,11 @@ class ObservationEncoder:
                 "metric": self.vocabulary.metric_,
                 "descriptor_size": int(self.vocabulary.descriptor_size_),
             }
+            rule = self.vocabulary.assignment_rule
+            if rule.assignment != "hard":
+                # written only when not hard, so hard encoders keep their header (and the
+                # cache fingerprints made from it); absent = hard, as in older files
+                cfg["vocabulary"]["assignment"] = rule.to_dict()
         for g in self.groups:
             cfg["groups"].append({
                 "name": g.name,
@@ -574,7 +580,8 @@ def _saved_words(cfg, arrays, path):
     # the file, and not on the first real image.
     ext.upsample_factor((1, 1))
     make_extractor(name, **{**params, "min_side": 0}).extract(np.zeros((16, 16), np.uint8))
-    return ext, Vocabulary.from_words(words, metric=metric)
+    rule = AssignmentRule.from_dict(vcfg.raw("assignment", None))  # older files: hard
+    return ext, Vocabulary.from_words(words, metric=metric, assignment=rule)
 
 
 def _saved_groups(cfg, arrays, path) -> list:

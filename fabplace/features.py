@@ -1,7 +1,13 @@
 """Local features (keypoints + descriptors) from OpenCV's SIFT and ORB.
 
 Extractors follow the scikit-learn convention: ``__init__`` only stores parameters,
-which are validated when :meth:`extract` runs. The OpenCV detector is created per call
+which are validated when :meth:`extract` runs.
+
+Keypoints come from the detector (``keypoints="detect"``), from a regular dense grid
+(``"grid"``: small images such as 64 x 32 frames give the detector almost nothing, a grid
+still gives every image words) or from the detector with a fallback to the grid when it
+finds fewer than ``min_keypoints`` (``"auto"``). Grid keypoints are described with the
+same SIFT / ORB descriptor (OpenCV ``compute``), upright (angle 0). The OpenCV detector is created per call
 (it costs well under a microsecond), so extractors hold no OpenCV object, pickle
 cleanly (Dask, multiprocessing) and are safe to share between threads.
 """
@@ -17,9 +23,14 @@ import numpy as np
 from .exceptions import FabplaceError
 from .images import to_grey
 from .params import ParamsMixin
-from .validation import check_float, check_int
+from .validation import check_choice, check_float, check_int
 
 logger = logging.getLogger(__name__)
+
+#: Where keypoints come from: the detector, a dense grid, or the grid when detection fails.
+KEYPOINT_MODES = ("detect", "grid", "auto")
+#: ``"auto"`` falls back to the grid below this many detected keypoints.
+DEFAULT_MIN_KEYPOINTS = 50
 
 __all__ = [
     "Features",
@@ -27,6 +38,10 @@ __all__ = [
     "SiftExtractor",
     "OrbExtractor",
     "EXTRACTORS",
+    "KEYPOINT_MODES",
+    "DEFAULT_MIN_KEYPOINTS",
+    "grid_step",
+    "grid_keypoints",
     "make_extractor",
     "extractor_from_params",
 ]
@@ -46,6 +61,10 @@ class Features:
         for binary ones (ORB, D = 32 bytes = 256 bits).
     binary : bool
         True for packed binary descriptors (compared with the Hamming distance).
+    grid : bool, default False
+        True when the keypoints are the dense grid (:func:`grid_keypoints`) rather than
+        detected ones; reported by the evaluation (how many images fell back to the grid).
+        Provenance only: equality compares keypoints and descriptors, not this flag.
 
     Notes
     -----
@@ -56,6 +75,7 @@ class Features:
     keypoints: np.ndarray
     descriptors: np.ndarray
     binary: bool = False
+    grid: bool = False
 
     def __post_init__(self) -> None:
         kp = np.ascontiguousarray(self.keypoints, dtype=np.float32)
@@ -87,6 +107,7 @@ class Features:
         object.__setattr__(self, "keypoints", kp)
         object.__setattr__(self, "descriptors", desc)
         object.__setattr__(self, "binary", binary)
+        object.__setattr__(self, "grid", bool(self.grid))
 
     @property
     def n(self) -> int:
@@ -134,7 +155,70 @@ class Features:
 
     def __repr__(self) -> str:
         kind = "binary" if self.binary else "float"
-        return f"Features(n={self.n}, descriptor_size={self.descriptor_size}, {kind})"
+        grid = ", grid" if self.grid else ""
+        return f"Features(n={self.n}, descriptor_size={self.descriptor_size}, {kind}{grid})"
+
+
+def grid_step(shape) -> int:
+    """Spacing (pixels) of the dense grid of an image: ``max(4, shorter side // 8)``.
+
+    Eight rows across the shorter side keep a 64 x 32 frame at 16 x 8 = 128 keypoints and
+    a 640 x 480 one at 13 x 10; below 4 pixels neighbouring patches would share almost
+    all their pixels.
+
+    Parameters
+    ----------
+    shape : tuple
+        ``(H, W, ...)`` of the image.
+
+    Returns
+    -------
+    int
+    """
+    h, w = int(shape[0]), int(shape[1])
+    if h < 1 or w < 1:
+        raise ValueError(f"image must have at least one pixel; got shape {tuple(shape)}")
+    return max(4, min(h, w) // 8)
+
+
+def grid_keypoints(shape) -> np.ndarray:
+    """The dense grid of an image: keypoints at the centres of ``step x step`` cells.
+
+    With ``s = grid_step(shape)``, ``n = W // s`` columns and ``m = H // s`` rows, centres
+    are ``x = (W - n s) / 2 + s/2 + i s`` (``i = 0 .. n - 1``) and likewise for ``y``, row
+    by row: the cells are centred, so the pixels left over are split between both edges
+    and every pixel is within ``s`` of a centre. Each keypoint has size ``2 s`` (its patch
+    reaches the neighbouring centres) and angle 0 (upright descriptors: a grid has no
+    orientation). A side shorter than one cell gets one centre at its middle.
+
+    Parameters
+    ----------
+    shape : tuple
+        ``(H, W, ...)`` of the image.
+
+    Returns
+    -------
+    ndarray of float32, shape (N, 4)
+        Columns ``x, y, size, angle`` as in :class:`Features`, ``N = (H // s) (W // s)``
+        (at least 1).
+    """
+    h, w = int(shape[0]), int(shape[1])
+    step = grid_step((h, w))
+    xs = _centres(w, step)
+    ys = _centres(h, step)
+    gx, gy = np.meshgrid(xs, ys)
+    out = np.zeros((gx.size, 4), np.float32)
+    out[:, 0] = gx.ravel()
+    out[:, 1] = gy.ravel()
+    out[:, 2] = 2 * step
+    return out
+
+
+def _centres(length: int, step: int) -> np.ndarray:
+    n = length // step
+    if n == 0:
+        return np.array([length / 2])
+    return (length - n * step) / 2 + step / 2 + step * np.arange(n)
 
 
 def _keypoints_to_array(keypoints) -> np.ndarray:
@@ -160,12 +244,17 @@ class OpenCVExtractor(ParamsMixin):
         ``D``: floats per descriptor, or bytes for binary ones.
     descriptor_dtype : type
         ``numpy.float32`` or ``numpy.uint8``.
+    grid_on_upsample : bool
+        Whether grid keypoints are described on the ``min_side`` upsample (ORB: its
+        31-pixel patch needs the room) or at the original resolution (SIFT: its window
+        grows with the keypoint size, and an upsample adds no information to describe).
     """
 
     name: str = ""
     binary: bool = False
     descriptor_size: int = 0
     descriptor_dtype: type = np.float32
+    grid_on_upsample: bool = True
 
     def upsample_factor(self, shape) -> int:
         """Integer factor applied before detection: ceil(min_side / shorter side), or 1."""
@@ -178,8 +267,15 @@ class OpenCVExtractor(ParamsMixin):
     def _create(self):  # pragma: no cover - overridden
         raise NotImplementedError
 
+    def keypoint_mode(self) -> str:
+        """The validated ``keypoints`` parameter (one of :data:`KEYPOINT_MODES`)."""
+        return check_choice("keypoints", self.keypoints, KEYPOINT_MODES)
+
+    def _min_keypoints(self) -> int:
+        return check_int("min_keypoints", self.min_keypoints, 0)
+
     def extract(self, image) -> Features:
-        """Detect keypoints and compute their descriptors.
+        """Find keypoints (detected, grid or auto) and compute their descriptors.
 
         Parameters
         ----------
@@ -191,26 +287,61 @@ class OpenCVExtractor(ParamsMixin):
         -------
         Features
             ``keypoints`` (N, 4) float32 and ``descriptors`` (N, descriptor_size) of
-            ``descriptor_dtype``. A textureless image gives ``N == 0`` (never an error).
+            ``descriptor_dtype``; ``grid`` says whether they are the dense grid. A
+            textureless image gives ``N == 0`` in ``"detect"`` mode (never an error).
+
+        Notes
+        -----
+        ``"auto"`` uses the detected keypoints when there are at least ``min_keypoints``
+        of them, else the grid (detection is then wasted work, about one extraction).
+        ORB drops grid keypoints whose patch crosses the image border, so ORB grids are
+        smaller than :func:`grid_keypoints` near the edges.
         """
-        grey = to_grey(image)
+        mode = self.keypoint_mode()
+        threshold = self._min_keypoints()
+        original = to_grey(image)
         detector = self._create()
-        factor = self.upsample_factor(grey.shape)
-        if factor > 1:
-            # small images give too few keypoints (corridor 160x120: ~80 SIFT); detect on
-            # an integer upsample and report keypoints in original pixels
-            grey = cv2.resize(grey, None, fx=factor, fy=factor, interpolation=cv2.INTER_CUBIC)
-        keypoints, descriptors = detector.detectAndCompute(grey, None)
+        shape = original.shape
+        up = self.upsample_factor(shape)
+        # small images give too few keypoints (corridor 160x120: ~80 SIFT); detect on an
+        # integer upsample and report keypoints in original pixels
+        grey = original
+        if up > 1 and (mode != "grid" or self.grid_on_upsample):
+            grey = cv2.resize(original, None, fx=up, fy=up, interpolation=cv2.INTER_CUBIC)
+        keypoints = descriptors = None
+        if mode != "grid":
+            keypoints, descriptors = detector.detectAndCompute(grey, None)
+            n_found = 0 if descriptors is None else len(keypoints)
+            if mode == "auto" and n_found < threshold:
+                logger.debug("%s: %d keypoints < %d, using the grid", self.name, n_found, threshold)
+                keypoints = descriptors = None
+        grid = keypoints is None
+        factor = up
+        if grid:
+            if not self.grid_on_upsample:
+                grey, factor = original, 1
+            keypoints, descriptors = self._compute_grid(detector, grey, shape, factor)
         if descriptors is None or len(keypoints) == 0:
             logger.debug(
-                "%s: no keypoints in a %dx%d image", self.name, grey.shape[1], grey.shape[0]
+                "%s: no keypoints in a %dx%d image", self.name, shape[1], shape[0]
             )
-            return Features.empty(self.descriptor_size, self.binary)
+            return Features(np.zeros((0, 4), np.float32),
+                            np.zeros((0, self.descriptor_size), self.descriptor_dtype),
+                            self.binary, grid)
         kp = _keypoints_to_array(keypoints)
         if factor > 1:
             kp[:, :3] /= factor  # x, y, size back in original pixels
         desc = np.ascontiguousarray(descriptors, dtype=self.descriptor_dtype)
-        return Features(kp, desc, self.binary)
+        return Features(kp, desc, self.binary, grid)
+
+    def _compute_grid(self, detector, grey, shape, factor):
+        """OpenCV keypoints and descriptors of the grid of ``shape``, on the (upsampled) ``grey``."""
+        grid = grid_keypoints(shape)
+        grid[:, :3] *= factor  # the grid is laid out in original pixels
+        # octave 0: describe on the base level of the pyramid (the grid sizes are its scale)
+        keypoints = [cv2.KeyPoint(float(x), float(y), float(s), float(a), 0.0, 0)
+                     for x, y, s, a in grid]
+        return detector.compute(grey, keypoints)
 
 
 class SiftExtractor(OpenCVExtractor):
@@ -232,6 +363,13 @@ class SiftExtractor(OpenCVExtractor):
         Images whose shorter side is below this are upsampled (cubic, by the integer
         factor ceil(min_side / shorter side)) before detection; keypoints are reported in
         original pixels. 0 turns it off.
+    keypoints : {"detect", "grid", "auto"}, default "detect"
+        Where keypoints come from: the detector, the dense grid of :func:`grid_keypoints`
+        (same descriptor, upright), or the detector with the grid as fallback when it
+        finds fewer than ``min_keypoints``. Encoders saved before this parameter existed
+        load as ``"detect"``.
+    min_keypoints : int, default 50
+        ``"auto"`` threshold (ignored by the other modes).
 
     Notes
     -----
@@ -243,6 +381,9 @@ class SiftExtractor(OpenCVExtractor):
     binary = False
     descriptor_size = 128
     descriptor_dtype = np.float32
+    # measured on 64 x 32 frames: 0.49 s per image on the 5x upsample, where every
+    # descriptor window spans the whole image at pyramid level 0, against ~0.1 s here
+    grid_on_upsample = False
 
     def __init__(
         self,
@@ -253,8 +394,12 @@ class SiftExtractor(OpenCVExtractor):
         edge_threshold: float = 10.0,
         sigma: float = 1.6,
         min_side: int = 160,
+        keypoints: str = "detect",
+        min_keypoints: int = DEFAULT_MIN_KEYPOINTS,
     ):
         self.min_side = min_side
+        self.keypoints = keypoints
+        self.min_keypoints = min_keypoints
         self.n_features = n_features
         self.n_octave_layers = n_octave_layers
         self.contrast_threshold = contrast_threshold
@@ -297,6 +442,13 @@ class OrbExtractor(OpenCVExtractor):
         Images whose shorter side is below this are upsampled (cubic, by the integer
         factor ceil(min_side / shorter side)) before detection; keypoints are reported in
         original pixels. 0 turns it off.
+    keypoints : {"detect", "grid", "auto"}, default "detect"
+        Where keypoints come from: the detector, the dense grid of :func:`grid_keypoints`
+        (same descriptor, upright), or the detector with the grid as fallback when it
+        finds fewer than ``min_keypoints``. Encoders saved before this parameter existed
+        load as ``"detect"``.
+    min_keypoints : int, default 50
+        ``"auto"`` threshold (ignored by the other modes).
 
     Notes
     -----
@@ -320,8 +472,12 @@ class OrbExtractor(OpenCVExtractor):
         fast_threshold: int = 20,
         patch_size: int = 31,
         min_side: int = 160,
+        keypoints: str = "detect",
+        min_keypoints: int = DEFAULT_MIN_KEYPOINTS,
     ):
         self.min_side = min_side
+        self.keypoints = keypoints
+        self.min_keypoints = min_keypoints
         self.n_features = n_features
         self.scale_factor = scale_factor
         self.n_levels = n_levels

@@ -10,7 +10,8 @@ Two metrics:
 
 Quantisation is always the *exact* nearest word (ties go to the lowest word index), so a
 fitted vocabulary needs nothing but its ``words_`` array; that is all :meth:`Vocabulary.save`
-stores, and loading takes milliseconds.
+stores, and loading takes milliseconds. Observations (:meth:`Vocabulary.transform`) may also
+set each descriptor's next nearest words (``assignment="multiple"``, :mod:`fabplace.assignment`).
 """
 from __future__ import annotations
 
@@ -22,6 +23,7 @@ from typing import Any, Iterable
 import numpy as np
 
 from . import io as _io
+from .assignment import ASSIGNMENTS, MAX_K, AssignmentRule, k_nearest_words, words_of_assignment
 from .choices import VOCABULARY_ALGORITHMS
 from .estimator import EstimatorBase
 from .exceptions import FormatError, NotFittedError
@@ -427,6 +429,16 @@ class Vocabulary(EstimatorBase):
     random_state : int, RandomState or None, default None
         Seed for subsampling and initialisation; the same seed and data give the same
         words.
+    assignment : {"hard", "multiple"}, default "hard"
+        How :meth:`transform` / :meth:`transform_words` turn descriptors into words:
+        ``"hard"`` sets each descriptor's nearest word; ``"multiple"`` its
+        ``assignment_k`` nearest (:mod:`fabplace.assignment`). :meth:`quantize` is always
+        the nearest word.
+    assignment_k : int, default 2
+        Words per descriptor under ``"multiple"`` (1 to 16; 1 is the same as ``"hard"``).
+    assignment_ratio : float or None, default None
+        ``"multiple"`` only: the j-th nearest word is set only when ``d_j <= ratio * d_1``
+        (Euclidean or Hamming distance; >= 1). None sets all ``assignment_k``.
 
     Attributes
     ----------
@@ -465,6 +477,9 @@ class Vocabulary(EstimatorBase):
         algorithm: str = "minibatch",
         branching: int | None = None,
         random_state=None,
+        assignment: str = "hard",
+        assignment_k: int = 2,
+        assignment_ratio: float | None = None,
     ):
         self.n_words = n_words
         self.metric = metric
@@ -475,6 +490,9 @@ class Vocabulary(EstimatorBase):
         self.algorithm = algorithm
         self.branching = branching
         self.random_state = random_state
+        self.assignment = assignment
+        self.assignment_k = assignment_k
+        self.assignment_ratio = assignment_ratio
 
     # ------------------------------------------------------------------ fitting
     def fit(self, descriptors, y=None) -> "Vocabulary":
@@ -515,6 +533,7 @@ class Vocabulary(EstimatorBase):
                 "words than training descriptors"
             )
         rng = check_random_state(self.random_state)
+        _ = self.assignment_rule  # bad assignment settings fail before the (long) clustering
 
         arrays = self._training_arrays(descriptors)
         dtype = arrays[0].dtype
@@ -722,13 +741,48 @@ class Vocabulary(EstimatorBase):
             A dtype that does not fit the metric.
         """
         self._check_fitted()
-        x = self._validate(descriptors)
+        return self._nearest(self._validate(descriptors))
+
+    def _nearest(self, x: np.ndarray) -> np.ndarray:
+        """:meth:`quantize` of already validated descriptors."""
         if x.shape[0] == 0:
             return np.zeros(0, dtype=np.int64)
         if self.metric_ == "hamming":
             labels, _ = _hamming_nearest(_pack_words(np.ascontiguousarray(x)), self._packed_words())
             return labels
         return _euclidean_nearest(x, self.words_)
+
+    @property
+    def assignment_rule(self) -> AssignmentRule:
+        """The validated ``assignment`` / ``assignment_k`` / ``assignment_ratio`` settings.
+
+        Raises
+        ------
+        ValueError, TypeError
+            An unknown assignment or a ``k`` / ``ratio`` out of range.
+        """
+        return AssignmentRule(self.assignment, self.assignment_k, self.assignment_ratio)
+
+    def assign(self, descriptors) -> np.ndarray:
+        """The words each descriptor sets under the assignment rule.
+
+        Parameters
+        ----------
+        descriptors : ndarray, shape (N, D)
+
+        Returns
+        -------
+        ndarray of int64, shape (N, k)
+            ``k = 1`` for hard assignment (the column is :meth:`quantize`), else
+            ``assignment_k``: word ids nearest first (ties to the lower id), ``-1`` where
+            the ratio rule left a word out.
+        """
+        self._check_fitted()
+        rule = self.assignment_rule
+        x = self._validate(descriptors)
+        if rule.is_hard:
+            return self._nearest(x)[:, None]
+        return k_nearest_words(x, self.words_, self.metric_, rule.k, rule.ratio)
 
     def _packed_words(self) -> np.ndarray:
         cache = self.__dict__.get("_packed_cache")
@@ -753,9 +807,10 @@ class Vocabulary(EstimatorBase):
         Returns
         -------
         ndarray of int64, shape (n_seen,)
-            Sorted, unique word indices (empty if ``N == 0``).
+            Sorted, unique word indices (empty if ``N == 0``): every word a descriptor
+            sets under the assignment rule (:meth:`assign`).
         """
-        return np.unique(self.quantize(descriptors))
+        return words_of_assignment(self.assign(descriptors))
 
     def transform(self, descriptors_per_image) -> np.ndarray:
         """Binary bag-of-words observation of each image.
@@ -769,9 +824,11 @@ class Vocabulary(EstimatorBase):
         Returns
         -------
         ndarray of uint8, shape (n_images, n_words_)
-            ``1`` where the image contains at least one descriptor quantised to that word.
+            ``1`` where at least one of the image's descriptors sets that word (its nearest
+            word; under ``assignment="multiple"`` also the next ones, see :meth:`assign`).
         """
         self._check_fitted()
+        _ = self.assignment_rule  # validated before any work
         if isinstance(descriptors_per_image, np.ndarray) and descriptors_per_image.ndim == 2:
             raise TypeError(
                 "transform expects one descriptor array per image (a list); for a single "
@@ -787,9 +844,11 @@ class Vocabulary(EstimatorBase):
         if self.metric_ == "hamming":
             from ._kernels import hamming  # noqa: F401  (numba's pool, limited below)
         with limit_threads():
-            labels = self.quantize(np.concatenate(nonempty, axis=0))
-        rows = np.repeat(np.arange(len(items)), sizes)
-        out[rows, labels] = 1
+            labels = self.assign(np.concatenate(nonempty, axis=0))  # (N, k)
+        rows = np.repeat(np.arange(len(items)), sizes * labels.shape[1])
+        labels = labels.ravel()
+        keep = labels >= 0  # -1: left out by the ratio rule
+        out[rows[keep], labels[keep]] = 1
         return out
 
     # ------------------------------------------------------------------ persistence
@@ -828,7 +887,8 @@ class Vocabulary(EstimatorBase):
         )
 
     @classmethod
-    def from_words(cls, words, *, metric: str | None = None) -> "Vocabulary":
+    def from_words(cls, words, *, metric: str | None = None,
+                   assignment: AssignmentRule | None = None) -> "Vocabulary":
         """A fitted vocabulary from its word centres (e.g. stored inside another model file).
 
         Parameters
@@ -837,6 +897,8 @@ class Vocabulary(EstimatorBase):
             float32 centres (euclidean) or packed uint8 bit centres (hamming).
         metric : {"euclidean", "hamming"}, optional
             Defaults to the one implied by the dtype.
+        assignment : AssignmentRule, optional
+            How descriptors set words (default: hard assignment).
         """
         words = np.asarray(words)
         if words.ndim != 2 or words.shape[0] < 1 or words.shape[1] < 1:
@@ -848,7 +910,9 @@ class Vocabulary(EstimatorBase):
         words = words.astype(np.uint8 if metric == "hamming" else np.float32, copy=False)
         if words.dtype.kind == "f" and not np.isfinite(words).all():
             raise ValueError("words contain NaN or infinite values")
-        voc = cls(int(words.shape[0]), metric=metric)
+        rule = AssignmentRule() if assignment is None else assignment
+        voc = cls(int(words.shape[0]), metric=metric, assignment=rule.assignment,
+                  assignment_k=rule.k, assignment_ratio=rule.ratio)
         voc.words_ = np.ascontiguousarray(words)
         voc.n_words_ = int(words.shape[0])
         voc.metric_ = metric
@@ -932,6 +996,13 @@ def _saved_estimator_params(p, valid: set) -> dict:
         est["algorithm"] = p.choice("algorithm", ALGORITHMS)
     if "branching" in p:
         est["branching"] = p.integer("branching", low=2, none_ok=True)
+    # files written before multiple assignment existed lack these: hard assignment
+    if "assignment" in p:
+        est["assignment"] = p.choice("assignment", ASSIGNMENTS)
+    if "assignment_k" in p:
+        est["assignment_k"] = p.integer("assignment_k", low=1, high=MAX_K)
+    if "assignment_ratio" in p:
+        est["assignment_ratio"] = p.real("assignment_ratio", low=1.0, none_ok=True)
     if "random_state" in p:  # what numpy's RandomState accepts as a seed
         est["random_state"] = p.integer("random_state", low=0, high=2**32 - 1, none_ok=True)
     return {k: v for k, v in est.items() if k in valid}

@@ -18,6 +18,7 @@ def _registries():
         "VARIANTS": tuple(maps.VARIANTS),
         "NEW_PLACE_MODELS": tuple(config.SCHEMA["fabmap"]["new_place"].choices),
         "EXTRACTORS": tuple(features.EXTRACTORS),
+        "KEYPOINT_MODES": tuple(features.KEYPOINT_MODES),
         "DESCRIPTORS": tuple(DESCRIPTORS),
         "BINARIZATION_MODES": tuple(binarize.MODES),
         "VOCABULARY_ALGORITHMS": tuple(vocabulary.ALGORITHMS),
@@ -50,7 +51,7 @@ def test_cli_offers_the_declared_names():
 
     offered = _option_choices(build_parser())
     expected = {"--variant": choices.VARIANTS, "--new-place": choices.NEW_PLACE_MODELS,
-                "--extractor": choices.EXTRACTORS, "--descriptor": choices.DESCRIPTORS,
+                "--extractor": choices.EXTRACTORS, "--keypoints": choices.KEYPOINT_MODES, "--descriptor": choices.DESCRIPTORS,
                 "--binarization": choices.BINARIZATION_MODES, "--algorithm": choices.VOCABULARY_ALGORITHMS,
                 "--method": choices.CLUSTER_METHODS, "--metric": choices.METRICS,
                 "--baseline": choices.BASELINES, "--on-bad-image": choices.BAD_IMAGE_POLICIES}

@@ -17,7 +17,7 @@ LAYERS = {
     "kernels": ["_kernels"],
     "base": ["config", "exceptions", "io", "posterior", "progress", "images", "validation", "params",
              "choices", "threads", "estimator", "cluster"],
-    "observe": ["features", "vocabulary", "descriptors", "binarize", "encoder", "presets", "batch_encoding"],
+    "observe": ["features", "vocabulary", "assignment", "descriptors", "binarize", "encoder", "presets", "batch_encoding"],
     "tree": ["chow_liu"],
     "maps": ["fabmap", "fabmap2", "fabmap_fast", "maps", "batch", "place_map", "sharded"],
     "data": ["datasets", "openfabmap_io", "training", "frame_sources", "frame_datasets"],

@@ -51,6 +51,9 @@ def add_models(p, *, train=True):
                        "folders / datasets first instead of using --models")
         p.add_argument("--train-frames", metavar="A:B", help="use only training images A..B-1 (sorted order)")
         p.add_argument("--extractor", choices=choices.EXTRACTORS, default="sift", help="features for --train")
+        p.add_argument("--keypoints", choices=choices.KEYPOINT_MODES, default="detect",
+                       help="keypoints for --train: detect, grid (dense, small images) or auto (grid "
+                            "when fewer than 50 are detected)")
         p.add_argument("--n-words", type=int_at_least(2), default=1500, help="vocabulary size for --train")
         p.add_argument("--seed", type=NONNEG_INT, default=0, help="random seed for --train")
         p.add_argument("--observations", metavar="PRESET",
@@ -147,8 +150,9 @@ def models_from_args(args):
         images = training_images(args.train, getattr(args, "train_frames", None), "--train-frames")
         logger.info("training models (%s) on %d images", observations or "bow", len(images))
         return train_models(images, observations=observations or "bow", binarization=binarization,
-                            extractor=args.extractor, n_words=args.n_words,
-                            random_state=args.seed, progress=not args.quiet)
+                            extractor=args.extractor,
+                            extractor_params={"keypoints": getattr(args, "keypoints", "detect")},
+                            n_words=args.n_words, random_state=args.seed, progress=not args.quiet)
     models = load_models(getattr(args, "models", None) or None, getattr(args, "models_name", "default"))
     if getattr(args, "train_groups", None):
         images = training_images(args.train_groups, getattr(args, "train_frames", None), "--train-frames")

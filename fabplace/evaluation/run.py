@@ -17,6 +17,7 @@ from typing import Any
 from ..config import validate_config
 from ..datasets import Dataset
 from ..encoder import BAD_IMAGE_POLICIES
+from ..assignment import rule_from_config
 from ..images import DEFAULT_MAX_SIDE, check_max_side
 from ..threads import limit_threads
 from .outputs import TABLE_COLUMNS, write_evaluation  # noqa: F401 - TABLE_COLUMNS: its old home
@@ -25,7 +26,7 @@ from .runners import RUNNERS, EvaluationSettings, compute_descriptors, extractio
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["evaluate_dataset", "prepare_settings", "image_max_side", "compute_descriptors"]
+__all__ = ["evaluate_dataset", "prepare_settings", "image_max_side", "with_assignment", "compute_descriptors"]
 
 
 def image_max_side(config: dict, default: int = DEFAULT_MAX_SIDE) -> int:
@@ -35,6 +36,25 @@ def image_max_side(config: dict, default: int = DEFAULT_MAX_SIDE) -> int:
     """
     section = config.get("image") or {}
     return check_max_side(section.get("max_side", default))
+
+
+def with_assignment(encoder, config: dict):
+    """``encoder``, or a copy whose vocabulary follows the configuration's ``words`` section.
+
+    The caller's encoder (and its vocabulary) are never changed.
+    """
+    if not encoder.uses_words:
+        return encoder
+    voc = encoder.vocabulary
+    rule = rule_from_config(config, voc.assignment_rule)
+    if rule == voc.assignment_rule:
+        return encoder
+    voc = copy.copy(voc)
+    voc.set_params(assignment=rule.assignment, assignment_k=rule.k, assignment_ratio=rule.ratio)
+    encoder = copy.copy(encoder)
+    encoder.vocabulary = voc
+    logger.info("word assignment: %s", rule.describe())
+    return encoder
 
 
 def _method_label(config: dict, kind: str) -> str:
@@ -77,6 +97,7 @@ def prepare_settings(dataset: Dataset, models, config: dict, *, progress: bool =
     if check_max_side(encoder.max_side) != max_side:
         encoder = copy.copy(encoder)  # the caller's models keep their own bound
         encoder.max_side = max_side
+    encoder = with_assignment(encoder, config)
     if config["loop_closure"]["geometric_verification"] and not models.encoder.uses_words:
         logger.warning("observations without local features: geometric verification turned off")
         config = {**config, "loop_closure": {**config["loop_closure"], "geometric_verification": False}}

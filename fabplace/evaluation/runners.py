@@ -21,6 +21,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..encoder import EncodedImages
+from ..frame_datasets import frame_timestamps
 from ..geometry import verify_candidates
 from ..images import DEFAULT_MAX_SIDE, check_max_side, read_image_info
 from ..posterior import top_k
@@ -181,6 +182,12 @@ def extraction_report(encoder, images, features, batch: EncodedImages | None = N
         "median_keypoints_per_image": float(np.median(counts)) if counts else 0.0,
         "images_without_keypoints": int(sum(c == 0 for c in counts)),
         "max_side": max_side,
+        # hard, or multiple (k, ratio): fabplace.assignment
+        "word_assignment": encoder.vocabulary.assignment_rule.describe(),
+        # where the keypoints came from: detect / grid / auto (grid below min_keypoints)
+        "keypoints": ext.keypoint_mode(),
+        "min_keypoints": int(ext.min_keypoints) if ext.keypoint_mode() == "auto" else None,
+        "images_on_grid": int(sum(bool(getattr(f, "grid", False)) for f in features if f is not None)),
     }
     if batch is not None:
         infos = [i for i in batch.infos if i is not None]
@@ -320,8 +327,11 @@ def evaluate_sequence(dataset, models, settings: EvaluationSettings, observation
         "n_geometric_checks": len(gv),
         "n_geometric_passed": int(sum(g.accepted for g in gv)),
     }
+    # a recording's frames carry their timestamps (as `fabplace run` writes them); image
+    # folders have none, and their cells stay empty, as in `run`
+    stamps = frame_timestamps(dataset) or {}
     detections = [
-        {"frame": r.frame, "image": images[r.frame].name,
+        {"frame": r.frame, "image": images[r.frame].name, "timestamp": stamps.get(images[r.frame].name),
          "best_frame": r.best_frame,
          "best_image": images[r.best_frame].name if r.best_frame >= 0 else "",
          "probability": r.probability, "new_place_probability": r.new_place_probability,

@@ -106,10 +106,11 @@ def run(args) -> int:
     if not models.encoder.uses_words:
         cfg["loop_closure"]["geometric_verification"] = False
     from ...evaluation.protocol import is_skipped
-    from ...evaluation.run import image_max_side
+    from ...evaluation.run import image_max_side, with_assignment
 
     # working resolution (image.max_side); saved with the models, so `query` uses it too
     models.encoder.max_side = image_max_side(image_config(args, cfg), models.encoder.max_side)
+    models.encoder = with_assignment(models.encoder, cfg)  # words.assignment / k / ratio
     gv = cfg["loop_closure"]["geometric_verification"]
     descriptor = build_descriptor(cfg, "sequence")
     fabmap = build_fabmap(models.tree, cfg, models.training_observations)

@@ -27,6 +27,9 @@ def add_parser(sub) -> None:
                    default="quantile_onehot")
     p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
     p.add_argument("--extractor", choices=choices.EXTRACTORS, default="sift")
+    p.add_argument("--keypoints", choices=choices.KEYPOINT_MODES, default="detect",
+                   help="keypoints: detect (the detector), grid (dense grid, for small images) or auto "
+                        "(grid when fewer than 50 are detected; default: detect)")
     p.add_argument("--n-words", type=int_at_least(2), default=1500)
     p.add_argument("--seed", type=NONNEG_INT, default=0)
     add_common(p)
@@ -39,10 +42,11 @@ def run(args) -> int:
     images = training_images(args.images, args.frames)
     t0 = time.perf_counter()
     models = train_models(images, observations=args.observations, binarization=args.binarization,
-                          extractor=args.extractor, n_words=args.n_words,
+                          extractor=args.extractor, extractor_params={"keypoints": args.keypoints},
+                          n_words=args.n_words,
                           random_state=args.seed, progress=not args.quiet)
     paths = save_models(models, args.out, args.name, params={"observations": args.observations,
-        "images": [str(p) for p in images], "extractor": args.extractor, "n_words": args.n_words,
+        "images": [str(p) for p in images], "extractor": args.extractor, "keypoints": args.keypoints, "n_words": args.n_words,
         "seed": args.seed})
     print(f"trained {args.n_words}-word {args.extractor} vocabulary and Chow-Liu tree on "
           f"{len(images)} images in {time.perf_counter() - t0:.1f} s")

@@ -22,6 +22,9 @@ def add_parser(sub) -> None:
     p.add_argument("--out", required=True, help="NAME.encoder.npz")
     p.add_argument("--frames", metavar="A:B", help="only images A..B-1 (sorted order)")
     p.add_argument("--extractor", choices=choices.EXTRACTORS, default="sift")
+    p.add_argument("--keypoints", choices=choices.KEYPOINT_MODES, default="detect",
+                   help="keypoints: detect (the detector), grid (dense grid, for small images) or auto "
+                        "(grid when fewer than 50 are detected; default: detect)")
     p.add_argument("--n-words", type=int_at_least(2), default=1500)
     p.add_argument("--algorithm", choices=choices.VOCABULARY_ALGORITHMS, default="minibatch",
                    help="SIFT vocabularies: MiniBatchKMeans (default) or a k-means tree, much faster for "
@@ -42,7 +45,7 @@ def run(args) -> int:
         raise SystemExit("fabplace vocab: --algorithm hierarchical is for SIFT (float) descriptors; ORB "
                          "vocabularies use k-majority clustering in Hamming space")
     images = training_images(args.images, args.frames)
-    ext = make_extractor(args.extractor)
+    ext = make_extractor(args.extractor, keypoints=args.keypoints)
     descs = [ext.extract(read_image(p)).descriptors for p in progress_bar(images, enabled=not args.quiet, desc="features")]
     t0 = time.perf_counter()
     vocab = Vocabulary(args.n_words, algorithm=args.algorithm, random_state=args.seed).fit(
