@@ -78,7 +78,7 @@ def _check_params(ratio, min_inliers, ransac_threshold, confidence, max_iters, r
 
 
 def _ratio_matches_opencv(da: np.ndarray, db: np.ndarray, ratio: float, norm: int):
-    """Lowe's ratio test on OpenCV's brute-force k=2 matches (``norm``: cv2.NORM_*).
+    """Lowe's ratio test on OpenCV's brute-force k=2 matches (``norm``: an OpenCV norm, e.g. NORM_L2).
 
     Returns (query indices, train indices), int64, in query order.
     """

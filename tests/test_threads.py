@@ -74,7 +74,7 @@ def test_auto_policy_follows_the_idle_cpus(monkeypatch):
     """Loaded (0 idle CPUs): one thread in every pool; idle: the pools keep their threads."""
     before = multi_threaded()
     voc = Vocabulary(50, n_init=1, max_iter=5, random_state=0).fit(sift_like(800))
-    seen = record_pools(monkeypatch, Vocabulary, "quantize")
+    seen = record_pools(monkeypatch, Vocabulary, "assign")
     descs = [sift_like(300, seed=s) for s in range(3)]
 
     monkeypatch.setattr(threads, "idle_cpus", lambda *a, **k: 0.0)
@@ -97,7 +97,7 @@ def test_encoder_and_tree_run_inside_the_limit(monkeypatch):
     images = [rng.integers(0, 255, (120, 160), dtype=np.uint8) for _ in range(3)]
     voc = Vocabulary(20, n_init=1, max_iter=5, random_state=0).fit(sift_like(400))
     enc = ObservationEncoder(SiftExtractor(min_side=0), voc)
-    seen = record_pools(monkeypatch, Vocabulary, "quantize")
+    seen = record_pools(monkeypatch, Vocabulary, "assign")
     enc.encode_many(images)
     assert seen and all(set(s.values()) == {1} for s in seen)
 
