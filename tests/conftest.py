@@ -169,3 +169,15 @@ def pytest_terminal_summary(terminalreporter):
     terminalreporter.write_line(
         f"fuzz: {total} generated cases in {len(_FUZZ.cases)} tests, {cpu:.1f} CPU s in the "
         f"test calls; session wall time {elapsed:.1f} s, session CPU {time.process_time():.1f} s")
+
+
+@pytest.fixture(scope="module")
+def dask_workers():
+    """A local Dask cluster of 2 worker processes on 127.0.0.1, one per test module (start-up
+    takes seconds); skipped without the [dask] extra."""
+    pytest.importorskip("distributed")
+    from fabplace.cluster import dask_client
+
+    with dask_client(workers=2) as c:
+        c.wait_for_workers(2, timeout=60)
+        yield c

@@ -47,16 +47,6 @@ def reference(models, image_dir):
     return np.vstack(rows).astype(np.uint8)
 
 
-@pytest.fixture(scope="module")
-def client():
-    pytest.importorskip("distributed")
-    from fabplace.cluster import dask_client
-
-    with dask_client(workers=2) as c:
-        c.wait_for_workers(2, timeout=60)
-        yield c
-
-
 def encode_cli(*args):
     return main(["encode", *map(str, args), "-q"])
 
@@ -75,15 +65,15 @@ def test_serial_cli_encode_equals_what_run_encodes(tmp_path, image_dir, referenc
     np.testing.assert_array_equal(load_observation_matrix(tmp_path / "again.npz"), reference)
 
 
-def test_dask_encode_equals_serial(tmp_path, image_dir, reference, client, capsys):
+def test_dask_encode_equals_serial(tmp_path, image_dir, reference, dask_workers, capsys):
     out = tmp_path / "obs.npz"
-    assert encode_cli(image_dir, "--out", out, "--scheduler", client.scheduler.address, "--json") == 0
+    assert encode_cli(image_dir, "--out", out, "--scheduler", dask_workers.scheduler.address, "--json") == 0
     report = json.loads(capsys.readouterr().out)
     assert report["n_encoded"] == N_IMAGES
     np.testing.assert_array_equal(load_observation_matrix(out), reference)
     # the library on the same client, no cache: the same rows
     images = sorted(image_dir.iterdir())
-    got = encode_collection(load_models().encoder, images, client=client)
+    got = encode_collection(load_models().encoder, images, client=dask_workers)
     np.testing.assert_array_equal(got.observations, reference)
     assert got.n_encoded == N_IMAGES and got.n_cached == 0
 
@@ -130,14 +120,14 @@ def test_a_killed_run_resumes_with_only_the_missing_images(tmp_path, image_dir, 
     np.testing.assert_array_equal(got.observations, reference)
 
 
-def test_partial_cache_on_dask_encodes_only_the_missing(tmp_path, image_dir, reference, client, capsys):
+def test_partial_cache_on_dask_encodes_only_the_missing(tmp_path, image_dir, reference, dask_workers, capsys):
     out = tmp_path / "obs.npz"
     assert encode_cli(image_dir, "--out", out) == 0
     entries = sorted((tmp_path / "obs.cache").glob("*.npy"))
     for p in entries[::3]:
         p.unlink()
     capsys.readouterr()
-    assert encode_cli(image_dir, "--out", out, "--scheduler", client.scheduler.address, "--json") == 0
+    assert encode_cli(image_dir, "--out", out, "--scheduler", dask_workers.scheduler.address, "--json") == 0
     report = json.loads(capsys.readouterr().out)
     assert report["n_encoded"] == len(entries[::3]) and report["n_cached"] == N_IMAGES - len(entries[::3])
     np.testing.assert_array_equal(load_observation_matrix(out), reference)
@@ -192,14 +182,14 @@ def test_bad_images(tmp_path, image_dir, models, reference, capsys):
         encode_collection(models.encoder, images, on_bad_image="ignore")
 
 
-def test_bad_image_on_dask_is_one_line_and_skip_works(tmp_path, image_dir, reference, client, capfd):
+def test_bad_image_on_dask_is_one_line_and_skip_works(tmp_path, image_dir, reference, dask_workers, capfd):
     folder = tmp_path / "imgs"
     folder.mkdir()
     for p in sorted(image_dir.iterdir())[:2]:
         shutil.copy2(p, folder / p.name)
     (folder / "zz_broken.png").write_bytes(b"\x89PNG garbage")
     capfd.readouterr()
-    address = client.scheduler.address
+    address = dask_workers.scheduler.address
     assert encode_cli(folder, "--out", tmp_path / "o.npz", "--scheduler", address) == 2
     err = capfd.readouterr().err
     assert err.count("\n") == 1 and "zz_broken.png" in err and err.startswith("fabplace encode: error:")

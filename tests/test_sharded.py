@@ -251,27 +251,17 @@ def _filled(tree, M):
 
 
 # ------------------------------------------------------------------------ on Dask
-@pytest.fixture(scope="module")
-def client():
-    pytest.importorskip("distributed")
-    from fabplace.cluster import dask_client
-
-    with dask_client(workers=2) as c:
-        c.wait_for_workers(2, timeout=60)
-        yield c
-
-
 @pytest.mark.parametrize("S", [2, 4])
-def test_dask_shards_equal_fabmap2(client, data, S):
+def test_dask_shards_equal_fabmap2(dask_workers, data, S):
     tree, M, Q, T = data
-    ref, sh = make_pair(tree, S, new_place="sampled", train=T, client=client)
+    ref, sh = make_pair(tree, S, new_place="sampled", train=T, client=dask_workers)
     fill((ref, sh), M[:60], M[60:66], [(5, M[70])])
     assert "dask" in repr(sh) and sum(sh.shard_sizes()) == 66
     assert_same_answers(ref, sh, Q[:6], 8)
     sh.close()
 
 
-def test_run_shards_gives_the_same_outputs(client, data, tmp_path):
+def test_run_shards_gives_the_same_outputs(dask_workers, data, tmp_path):
     """``fabplace run --observations ... --shards S`` writes the files the unsharded run writes."""
     from fabplace.cli import main
 
@@ -282,7 +272,7 @@ def test_run_shards_gives_the_same_outputs(client, data, tmp_path):
             str(tmp_path / "train.npy"), "--variant", "fabmap2", "--new-place", "sampled", "-q"]
     assert main(base + ["--out", str(tmp_path / "one")]) == 0
     assert main(base + ["--shards", "3", "--out", str(tmp_path / "three")]) == 0
-    assert main(base + ["--shards", "2", "--scheduler", client.scheduler.address,
+    assert main(base + ["--shards", "2", "--scheduler", dask_workers.scheduler.address,
                         "--out", str(tmp_path / "dask")]) == 0
     names = ["posteriors.npy", "log_likelihoods.npy", "results.txt"]
     if (tmp_path / "one" / "detections.csv").exists():
@@ -310,18 +300,18 @@ def test_run_shards_refusals(tmp_path, data, capsys, monkeypatch):
     assert str(exc.value) == ("fabplace run: --workers needs the [dask] extra: pip install 'fabplace[dask]'")
 
 
-def test_a_dead_worker_raises_shard_error(client, data):
+def test_a_dead_worker_raises_shard_error(dask_workers, data):
     """Kill the worker process holding a shard mid-session: the next query raises ShardError.
 
     The last test of the module: the cluster is shut down after it (its nanny restarts the
     worker, but the shard's state is gone)."""
     tree, M, Q, _ = data
     # timeout: a call to a worker that is already dead would wait for Dask's connect timeout (30 s)
-    sh = ShardedFabMap2(tree, n_shards=2, client=client, timeout=3)
+    sh = ShardedFabMap2(tree, n_shards=2, client=dask_workers, timeout=3)
     sh.add(M[:20])
     sh.search(Q[0], 3)
-    worker = sorted(client.scheduler_info()["workers"])[0]
-    pid = client.run(os.getpid, workers=[worker])[worker]
+    worker = sorted(dask_workers.scheduler_info()["workers"])[0]
+    pid = dask_workers.run(os.getpid, workers=[worker])[worker]
     os.kill(pid, signal.SIGKILL)
     with pytest.raises(ShardError, match="shard 0 of 2 failed during search"):
         sh.search(Q[0], 3)
