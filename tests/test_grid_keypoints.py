@@ -221,3 +221,21 @@ def test_extraction_report_counts_images_on_the_grid(tmp_path):
     plain = extraction_report(detect, paths, [detect.extractor.extract(i) for i in imgs])
     assert plain["keypoints"] == "detect" and plain["images_on_grid"] == 0
     assert plain["min_keypoints"] is None
+
+
+def test_features_command_takes_keypoints(tmp_path, capsys):
+    from fabplace.cli import main
+
+    img = np.full((32, 64), 90, np.uint8)  # flat: the detector finds nothing, the grid does
+    p = tmp_path / "flat.png"
+    cv2.imwrite(str(p), img)
+    out = {}
+    for mode in ("detect", "grid"):
+        out[mode] = tmp_path / f"{mode}.npz"
+        assert main(["features", str(p), "--keypoints", mode, "--out", str(out[mode]), "-q"]) == 0
+        assert f"keypoints {mode}" in capsys.readouterr().out
+    detected, _ = load_npz(out["detect"], "features", max_version=1)
+    grid, _ = load_npz(out["grid"], "features", max_version=1)
+    assert int(detected["offsets"][-1]) == 0
+    assert int(grid["offsets"][-1]) == len(grid_keypoints(img.shape))
+    assert peek_params(out["grid"])["extractor_params"]["keypoints"] == "grid"

@@ -21,6 +21,9 @@ def add_parser(sub) -> None:
                        description="Extract SIFT or ORB features; optionally save them.")
     p.add_argument("images", nargs="+", help="image files or folders")
     p.add_argument("--extractor", choices=choices.EXTRACTORS, default="sift")
+    p.add_argument("--keypoints", choices=choices.KEYPOINT_MODES, default="detect",
+                   help="where keypoints come from: detect (the detector), grid (a dense grid, for "
+                        "small images) or auto (the grid when fewer than 50 are detected)")
     p.add_argument("--out", help="write features to this .npz")
     add_common(p)
     p.set_defaults(func=run)
@@ -32,7 +35,7 @@ def run(args) -> int:
     from ...io import save_npz
     from ...progress import progress_bar
 
-    ext = make_extractor(args.extractor)
+    ext = make_extractor(args.extractor, keypoints=args.keypoints)
     images = list_images(args.images)
     counts, kps, descs = [], [], []
     for p in progress_bar(images, enabled=not args.quiet, desc="features"):
@@ -49,7 +52,7 @@ def run(args) -> int:
         }, format_version=1, params={"extractor": ext.name, "extractor_params": ext.get_params(),
                                      "images": [str(p) for p in images]})
     print(f"{len(images)} images, {int(np.sum(counts))} {ext.name} features "
-          f"(median {int(np.median(counts)) if counts else 0} per image)")
+          f"(median {int(np.median(counts)) if counts else 0} per image, keypoints {args.keypoints})")
     if args.out:
         print(f"wrote {args.out}")
     return 0
