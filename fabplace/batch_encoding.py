@@ -16,7 +16,6 @@ cache entries are written by this process as the answers arrive.
 from __future__ import annotations
 
 import hashlib
-import json
 import logging
 import os
 import tempfile
@@ -73,7 +72,8 @@ def encoder_fingerprint(encoder) -> str:
     """SHA-256 (hex) of everything that decides an encoder's bits.
 
     The configuration (extractor and descriptor parameters, layout, working resolution),
-    the vocabulary words and every binariser's fitted state.
+    the vocabulary words and every binariser's fitted state
+    (:meth:`fabplace.encoder.ObservationEncoder.fingerprint`).
 
     Parameters
     ----------
@@ -83,16 +83,7 @@ def encoder_fingerprint(encoder) -> str:
     -------
     str
     """
-    h = hashlib.sha256()
-    h.update(json.dumps(encoder.get_config(), sort_keys=True, default=str).encode())
-    if encoder.uses_words:
-        words = np.ascontiguousarray(encoder.vocabulary.words_)
-        h.update(str(words.dtype).encode() + str(words.shape).encode() + words.tobytes())
-    for g in encoder.groups:
-        for name, arr in sorted(g.binarizer.get_state().items()):
-            a = np.ascontiguousarray(arr)
-            h.update(name.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
-    return h.hexdigest()
+    return encoder.fingerprint()
 
 
 def cache_key(path, fingerprint: str) -> str:

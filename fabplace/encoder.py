@@ -33,6 +33,8 @@ Images from real cameras
 """
 from __future__ import annotations
 
+import hashlib
+import json
 import logging
 import os
 from dataclasses import dataclass
@@ -471,6 +473,30 @@ class ObservationEncoder:
         """
         batch = self.encode_batch(images, on_bad_image="error", progress=progress, desc=desc)
         return batch.observations, batch.features
+
+    def fingerprint(self) -> str:
+        """SHA-256 (hex) of everything that decides this encoder's bits.
+
+        The configuration (extractor and descriptor parameters, layout, working resolution),
+        the vocabulary words and every binariser's fitted state: two encoders with the same
+        fingerprint give the same observation for the same image. Caches of encodings
+        (:mod:`fabplace.batch_encoding`) and checkpoints of runs are keyed by it.
+
+        Returns
+        -------
+        str
+            64 hex digits.
+        """
+        h = hashlib.sha256()
+        h.update(json.dumps(self.get_config(), sort_keys=True, default=str).encode())
+        if self.uses_words:
+            words = np.ascontiguousarray(self.vocabulary.words_)
+            h.update(str(words.dtype).encode() + str(words.shape).encode() + words.tobytes())
+        for g in self.groups:
+            for name, arr in sorted(g.binarizer.get_state().items()):
+                a = np.ascontiguousarray(arr)
+                h.update(name.encode() + str(a.dtype).encode() + str(a.shape).encode() + a.tobytes())
+        return h.hexdigest()
 
     # -- persistence --------------------------------------------------------------------
     def get_config(self) -> dict:

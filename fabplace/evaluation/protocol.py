@@ -337,6 +337,10 @@ _RESULT_COLUMNS = {
 }
 
 
+#: Version of :func:`run_fingerprint`'s digests (2: the encoder part includes the binarisers).
+FINGERPRINT_SCHEME = 2
+
+
 def run_fingerprint(images: Sequence, models, config: dict) -> dict[str, Any]:
     """What a checkpoint of an online run belongs to: the images, the models, the configuration.
 
@@ -352,15 +356,14 @@ def run_fingerprint(images: Sequence, models, config: dict) -> dict[str, Any]:
     Returns
     -------
     dict
-        JSON-serialisable: ``n_images``, ``first_image``, ``last_image`` and SHA-256 digests
-        ``images``, ``models`` and ``config``.
+        JSON-serialisable: ``scheme`` (:data:`FINGERPRINT_SCHEME`), ``n_images``,
+        ``first_image``, ``last_image`` and SHA-256 digests ``images``, ``models`` and ``config``.
     """
     names = [Path(p).name for p in images]
     h = hashlib.sha256()
-    enc = models.encoder
-    h.update(json.dumps(enc.get_config(), sort_keys=True, default=str).encode())
-    if enc.uses_words:
-        h.update(np.ascontiguousarray(enc.vocabulary.words_).tobytes())
+    # the encoder's own fingerprint covers its binarisers' fitted states too (scheme 2):
+    # two bundles that differ only in their binarisers give different bits
+    h.update(models.encoder.fingerprint().encode())
     tree = models.tree
     for a in (tree.parent_, tree.p_, tree.p_given_parent_present_, tree.p_given_parent_absent_):
         h.update(np.ascontiguousarray(a).tobytes())
@@ -373,6 +376,7 @@ def run_fingerprint(images: Sequence, models, config: dict) -> dict[str, Any]:
         return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
     return {
+        "scheme": FINGERPRINT_SCHEME,
         "n_images": len(names), "first_image": names[0] if names else None,
         "last_image": names[-1] if names else None,
         "images": digest("\n".join(names)), "models": h.hexdigest(),
@@ -457,6 +461,10 @@ def load_run_checkpoint(path: str | os.PathLike, fabmap, fingerprint: dict, *,
                               required=tuple(f"result_{k}" for k in _RESULT_COLUMNS))
     params = header["params"]
     saved = params.get("fingerprint", {})
+    if saved.get("scheme", 1) != fingerprint["scheme"]:
+        raise FormatError(f"{path} was written by another fabplace version (fingerprint scheme "
+                          f"{saved.get('scheme', 1)}, now {fingerprint['scheme']}), so it cannot be checked "
+                          "against this run; delete it to start again")
     if saved.get("images") != fingerprint["images"]:
         raise FormatError(f"{path} belongs to another image list ({saved.get('n_images')} images "
                           f"{saved.get('first_image')}..{saved.get('last_image')}; now "

@@ -173,7 +173,7 @@ class _Pipeline:
             models.encoder, verification=self.features,
             fused_descriptor=None if self.descriptor is None else str(cfg["descriptor"]["name"]))
         fp = run_fingerprint([], models, cfg)
-        self.fingerprint = {"models": fp["models"], "config": fp["config"]}
+        self.fingerprint = {"scheme": fp["scheme"], "models": fp["models"], "config": fp["config"]}
 
     def new_fabmap(self):
         """An empty place map as ``fabplace run`` builds it (training samples added)."""
@@ -269,8 +269,12 @@ class ServiceMap:
             pipeline = _Pipeline(settings)
             if pipeline.fingerprint != self.journal.get_meta("fingerprint"):
                 self.journal.close()
-                what = [k for k in ("models", "config") if pipeline.fingerprint[k] !=
-                        (self.journal.get_meta("fingerprint") or {}).get(k)]
+                stored_fp = self.journal.get_meta("fingerprint") or {}
+                if stored_fp.get("scheme", 1) != pipeline.fingerprint["scheme"]:
+                    raise Conflict(f"map {name!r} was created by another fabplace version (fingerprint scheme "
+                                   f"{stored_fp.get('scheme', 1)}, now {pipeline.fingerprint['scheme']}); "
+                                   "create a new map")
+                what = [k for k in ("models", "config") if pipeline.fingerprint[k] != stored_fp.get(k)]
                 raise Conflict(f"map {name!r}: the {' and '.join(what)} changed since it was created "
                                "(its answers would differ); restore them or create a new map")
         self.settings = settings
