@@ -112,6 +112,11 @@ SCHEMA: dict[str, Any] = {
         "threshold": _prob(0.98, "accept a loop closure at this posterior", low_open=True),
         "geometric_verification": Option("bool", True, "RANSAC epipolar check of the best candidates"),
         "min_inliers": Option("int", 20, "inliers needed to pass geometric verification", low=0),
+        # a-contrario (ORSA) bound: the inliers needed grow with the matches and the image,
+        # instead of one count chosen for one camera (fabplace.geometry.log10_false_alarms)
+        "max_false_alarms": Option("float", None, "verification also needs the geometry's number of "
+                                   "false alarms <= this (1 is customary; none = inlier count only)",
+                                   low=0, low_open=True, nullable=True),
         "ratio": _prob(0.8, "Lowe ratio of the feature matches", low_open=True),
         "verify_top_k": Option("int", 5, "candidates verified per frame", low=1),
         # True: RANSAC only for candidates already above the threshold (same accepted

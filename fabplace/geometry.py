@@ -9,6 +9,7 @@ matches): such pairs are simply not accepted.
 from __future__ import annotations
 
 import logging
+import math
 import numbers
 from dataclasses import dataclass
 
@@ -20,7 +21,7 @@ from .validation import check_int
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["GeometricCheck", "ratio_matches_hamming", "verify_pair", "verify_candidates"]
+__all__ = ["GeometricCheck", "log10_false_alarms", "ratio_matches_hamming", "verify_pair", "verify_candidates"]
 
 _MIN_MATCHES = 8  # the 8-point minimum; RANSAC on fewer matches says nothing
 
@@ -39,16 +40,83 @@ class GeometricCheck:
         ``n_inliers >= min_inliers`` (and a fundamental matrix could be fitted).
     inlier_ratio : float
         ``n_inliers / n_matches`` (0.0 when there are no matches).
+    log10_nfa : float
+        log10 of the a-contrario number of false alarms of the fitted geometry
+        (:func:`log10_false_alarms`): how many pairs of unrelated images would show this
+        many inliers by chance. ``inf`` when no fundamental matrix was fitted.
     """
 
     n_matches: int
     n_inliers: int
     accepted: bool
     inlier_ratio: float
+    log10_nfa: float = float("inf")
+
+
+def log10_false_alarms(n_matches: int, n_inliers: int, alpha: float) -> float:
+    """log10 of the a-contrario number of false alarms of a fundamental matrix.
+
+    The background model (Moisan & Stival 2004, "A probabilistic criterion to detect rigid
+    point matches between two images", the ORSA criterion) is that the ``n`` matched points
+    of the second image are independent and uniform over the image, whatever the first. A
+    point then lies within the inlier distance of its epipolar line with probability at most
+    ``alpha = 2 * threshold * diameter / area``. The expected number of 7-point fundamental
+    matrices (up to 3 each) that explain ``k`` of ``n`` matches by chance is
+
+        NFA = 3 (n - 7) C(n, k) C(k, 7) alpha^(k - 7)
+
+    A geometry with NFA < 1 is one chance alone would produce less than once: the count of
+    inliers needed grows with the number of matches and with ``alpha``, instead of being a
+    fixed number chosen for one camera.
+
+    Parameters
+    ----------
+    n_matches : int
+        Ratio-test matches ``n`` (>= 7).
+    n_inliers : int
+        Inliers ``k`` of the fitted geometry (7 <= k <= n).
+    alpha : float
+        Probability that a random point is an inlier, in (0, 1].
+
+    Returns
+    -------
+    float
+        ``log10(NFA)``; ``inf`` when ``k < 8`` (the 7 sample points explain nothing) or ``n < 8``.
+    """
+    n, k = int(n_matches), int(n_inliers)
+    if n < _MIN_MATCHES or k < _MIN_MATCHES or k > n:
+        return float("inf")
+    a = min(max(float(alpha), 1e-300), 1.0)
+    ln_comb = (math.lgamma(n + 1) - math.lgamma(k + 1) - math.lgamma(n - k + 1)
+               + math.lgamma(k + 1) - math.lgamma(8) - math.lgamma(k - 6))
+    ln_nfa = math.log(3.0 * (n - 7)) + ln_comb + (k - 7) * math.log(a)
+    return ln_nfa / math.log(10.0)
+
+
+def _inlier_probability(pts: np.ndarray, threshold: float) -> float:
+    """``alpha`` of :func:`log10_false_alarms` for points spread like ``pts`` (N, 2).
+
+    The image is taken as the bounding box of the points (the extent the features cover;
+    the image size itself is not part of :class:`~fabplace.features.Features`).
+    """
+    lo, hi = pts.min(axis=0), pts.max(axis=0)
+    w, h = max(float(hi[0] - lo[0]), 1.0), max(float(hi[1] - lo[1]), 1.0)
+    return min(1.0, 2.0 * threshold * math.hypot(w, h) / (w * h))
 
 
 def _rejected(n_matches: int) -> GeometricCheck:
     return GeometricCheck(int(n_matches), 0, False, 0.0)
+
+
+def _check_max_false_alarms(value):
+    if value is None:
+        return None
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise TypeError(f"max_false_alarms must be a number or None; got {type(value).__name__}")
+    v = float(value)
+    if not math.isfinite(v) or v <= 0:
+        raise ValueError(f"max_false_alarms must be a finite number > 0 (or None: off); got {value!r}")
+    return v
 
 
 def _check_params(ratio, min_inliers, ransac_threshold, confidence, max_iters, random_state):
@@ -171,6 +239,7 @@ def verify_pair(
     confidence: float = 0.99,
     max_iters: int = 2000,
     random_state: int = 0,
+    max_false_alarms: float | None = None,
 ) -> GeometricCheck:
     """Check whether two images' features are consistent with one epipolar geometry.
 
@@ -193,6 +262,10 @@ def verify_pair(
     random_state : int, default 0
         Seed of OpenCV's RNG (``cv2.setRNGSeed``), set before RANSAC so the result is
         reproducible. This re-seeds OpenCV's (thread-local) global RNG.
+    max_false_alarms : float, optional
+        Also require the a-contrario number of false alarms of the fitted geometry
+        (:func:`log10_false_alarms`) to be at most this (1 is the customary bound). ``None``
+        (default): the inlier count alone decides.
 
     Returns
     -------
@@ -214,6 +287,7 @@ def verify_pair(
     ratio, min_inliers, ransac_threshold, confidence, max_iters, random_state = _check_params(
         ratio, min_inliers, ransac_threshold, confidence, max_iters, random_state
     )
+    max_false_alarms = _check_max_false_alarms(max_false_alarms)
     if a.binary != b.binary:
         raise ValueError(
             "cannot match binary descriptors against real-valued ones "
@@ -247,11 +321,16 @@ def verify_pair(
     if F is None or mask is None:
         return _rejected(n_matches)
     n_inliers = int(np.count_nonzero(mask))
+    log10_nfa = log10_false_alarms(n_matches, n_inliers, _inlier_probability(b.keypoints[:, :2], ransac_threshold))
+    accepted = n_inliers >= min_inliers
+    if max_false_alarms is not None:
+        accepted = accepted and log10_nfa <= math.log10(max_false_alarms)
     return GeometricCheck(
         n_matches=n_matches,
         n_inliers=n_inliers,
-        accepted=bool(n_inliers >= min_inliers),
+        accepted=bool(accepted),
         inlier_ratio=float(n_inliers) / n_matches,
+        log10_nfa=float(log10_nfa),
     )
 
 

@@ -66,7 +66,7 @@ _STATE_PARAMS = (
     "window", "threshold", "geometric_verification", "min_inliers", "ratio", "verify_top_k",
     "lazy_verification", "consistency", "consistency_tolerance", "motion_model", "p_new_place",
     "motion_bias", "random_state", "descriptor_weight", "similarity", "sequence_length",
-    "sequence_temperature", "sequence_contrast_window", "sequence_contrast",
+    "sequence_temperature", "sequence_contrast_window", "sequence_contrast", "max_false_alarms",
 )
 
 
@@ -136,6 +136,10 @@ class LoopClosureDetector:
         Verify the best candidate with RANSAC on local features (needs features).
     min_inliers : int, default 20
         RANSAC inliers needed to pass geometric verification.
+    max_false_alarms : float, optional
+        Geometric verification also needs the a-contrario number of false alarms of the
+        fitted geometry to be at most this (:func:`fabplace.geometry.log10_false_alarms`);
+        None (default here): the inlier count alone decides.
     ratio : float, default 0.8
         Lowe ratio for descriptor matching.
     verify_top_k : int, default 5
@@ -213,6 +217,7 @@ class LoopClosureDetector:
         sequence_temperature: float = 1.0,
         sequence_contrast_window: int | None = 10,  # fabplace.sequence.DEFAULT_CONTRAST_WINDOW
         sequence_contrast: str = "blend",
+        max_false_alarms: float | None = None,
         verification_store: VerificationStore | None = None,
     ):
         from .fusion import DescriptorMap
@@ -233,6 +238,9 @@ class LoopClosureDetector:
         self.threshold = float(threshold)
         self.geometric_verification = bool(geometric_verification)
         self.min_inliers = int(min_inliers)
+        self.max_false_alarms = None if max_false_alarms is None else float(max_false_alarms)
+        if self.max_false_alarms is not None and not (0.0 < self.max_false_alarms < float("inf")):
+            raise ValueError(f"max_false_alarms must be a finite number > 0 or None; got {max_false_alarms}")
         self.ratio = float(ratio)
         if int(verify_top_k) < 1:
             raise ValueError(f"verify_top_k must be >= 1, got {verify_top_k}")
@@ -482,6 +490,7 @@ class LoopClosureDetector:
             place, geometric = verify_candidates(
                 features, order, self.verification_store.get, ratio=self.ratio,
                 min_inliers=self.min_inliers, random_state=self.random_state,
+                max_false_alarms=self.max_false_alarms,
             )
             verified = place >= 0
             if verified:

@@ -121,6 +121,7 @@ def build_detector(fabmap: FabMap, config: dict, *, verification_store=None) -> 
         threshold=lc["threshold"],
         geometric_verification=lc["geometric_verification"],
         min_inliers=lc["min_inliers"],
+        max_false_alarms=lc.get("max_false_alarms"),
         ratio=lc["ratio"],
         verify_top_k=lc["verify_top_k"],
         lazy_verification=lc.get("lazy_verification", False),

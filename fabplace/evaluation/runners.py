@@ -226,6 +226,7 @@ def verify_traverse(log_likelihood: np.ndarray, query_features, map_features, lo
         order = top_k(log_likelihood[i, 1:], loop_closure["verify_top_k"])
         out[i], check = verify_candidates(query_features[i], order, map_features.__getitem__,
                                           ratio=loop_closure["ratio"], min_inliers=loop_closure["min_inliers"],
+                                          max_false_alarms=loop_closure.get("max_false_alarms"),
                                           random_state=random_state)
         if check is not None:
             inliers[i] = check.n_inliers
