@@ -159,6 +159,12 @@ SCHEMA: dict[str, Any] = {
                                          low=0, nullable=True),
         "recall_at": Option("int_list", [1, 5, 10], "K of the Recall@K figures", low=1),
     },
+    "adaptation": {
+        # online runs (fabplace run IMAGES, sequence datasets): refit the binarizers and the
+        # tree on the first N frames, then go on with them (fabplace.evaluation.online_adapt)
+        "after": Option("int", 0, "online runs: refit the binarizers and Chow-Liu tree on the first N "
+                        "frames, then use them (0 = off)", low=0),
+    },
     "image": {
         # 1600: an 8000x6000 JPEG then needs ~0.6 GB instead of 11 GB; every shared dataset's
         # images are far smaller, so their results do not change (fabplace.images)

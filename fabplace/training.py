@@ -171,6 +171,90 @@ def adapt_models(models: "Models", map_images: Sequence, *, progress: bool = Fal
     return adapted
 
 
+def observation_bits(encoder: ObservationEncoder, words, raw) -> np.ndarray:
+    """The observation ``encoder`` makes of a frame from its words and raw global descriptors.
+
+    Parameters
+    ----------
+    encoder : ObservationEncoder
+        Fitted.
+    words : array-like of int, shape (n_seen,)
+        Ids of the visual words seen (ignored without words).
+    raw : sequence of ndarray of float
+        The raw descriptor of each group, in ``encoder.groups`` order (group k: (D_k,)).
+
+    Returns
+    -------
+    ndarray of uint8, shape (encoder.n_bits,)
+        Equal to ``encoder.encode(image).bits`` for the image the parts came from.
+    """
+    parts = []
+    if encoder.uses_words:
+        wb = np.zeros(encoder.n_words, dtype=np.uint8)
+        wb[np.asarray(words, dtype=np.int64)] = 1
+        parts.append(wb)
+    if len(raw) != len(encoder.groups):
+        raise ValueError(f"got {len(raw)} raw descriptors for an encoder with {len(encoder.groups)} groups")
+    for g, d in zip(encoder.groups, raw):
+        parts.append(np.asarray(g.binarizer.transform(np.asarray(d, dtype=np.float64)[None, :])[0], dtype=np.uint8))
+    if not parts:
+        raise ValueError("the encoder has neither visual words nor descriptor groups")
+    return np.concatenate(parts) if len(parts) > 1 else parts[0]
+
+
+def fit_models_to_frames(models: "Models", words: Sequence, raw: Sequence, *, what: str = "frames",
+                         smoothing_eps: float = 0.01) -> "Models":
+    """Refit the binarizers and the Chow-Liu tree on frames already encoded (online adaptation).
+
+    The extractor, vocabulary and descriptors of ``models`` are kept; each group gets a
+    fresh binarizer with the same parameters, fitted on the frames' raw descriptors; the
+    tree is learnt from the frames' observations under the refitted binarizers.
+
+    Parameters
+    ----------
+    models : Models
+    words : sequence of int arrays, length n
+        Visual-word ids of each frame.
+    raw : sequence, length n, of sequences of float arrays
+        Raw descriptor of each group for each frame.
+    what : str
+        How to name the frames in reports.
+    smoothing_eps : float
+        Chow-Liu probability smoothing (as :func:`train_models`).
+
+    Returns
+    -------
+    Models
+        ``training_observations`` are the frames' own observations; ``adaptation`` says
+        what was refitted.
+    """
+    import copy
+
+    from .binarize import DescriptorBinarizer
+    from .encoder import DescriptorGroup
+
+    n = len(words)
+    if len(raw) != n:
+        raise ValueError(f"{n} word lists but {len(raw)} raw descriptor lists")
+    if n < 2:
+        raise ValueError(f"refitting the models needs at least 2 frames, got {n}")
+    base = models.encoder
+    groups = []
+    for k, g in enumerate(base.groups):
+        binarizer = DescriptorBinarizer(**g.binarizer.get_params())
+        binarizer.fit(np.vstack([np.asarray(r[k], dtype=np.float64) for r in raw]))
+        groups.append(DescriptorGroup(copy.deepcopy(g.descriptor), binarizer, g.name))
+    encoder = ObservationEncoder(base.extractor, base.vocabulary, groups, max_side=base.max_side)
+    X = np.vstack([observation_bits(encoder, w, r) for w, r in zip(words, raw)]).astype(np.uint8)
+    logger.info("refitting the Chow-Liu tree over %d bits on %d %s", X.shape[1], n, what)
+    tree = ChowLiuTree(smoothing_eps=smoothing_eps).fit(X)
+    refitted = (["binarizers"] if groups else []) + ["chow_liu_tree"]
+    return Models(encoder=encoder, tree=tree, training_observations=X,
+                  source=f"{models.source}, adapted to the {what} ({n} frames)",
+                  adaptation={"fitted_on": what, "n_images": n, "kept": "vocabulary" if base.uses_words else "",
+                              "refitted": refitted, "base_models": models.source})
+
+
 def _training_inputs(images, observations: str) -> tuple[bool, list, list]:
     """Check the image count, parse the observation preset and read the images.
 

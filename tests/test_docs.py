@@ -109,7 +109,7 @@ def test_generator_output_covers_the_parser_and_fills_in_help():
     assert "%(" not in text and "%%" not in text  # argparse placeholders expanded
     # e.g. the default and the choices of one option, as --help shows them
     evaluate = _sections(text)["fabplace evaluate"]
-    assert re.search(r"\| `--top-k-clusters` \| `TOP_K_CLUSTERS` \| `1` \|", evaluate)
+    assert re.search(r"\| `--top-k-clusters` \| `TOP_K_CLUSTERS` \| `auto` \|", evaluate)
     assert "`{sift,orb}`" in evaluate
 
 

@@ -112,7 +112,7 @@ def add_compact_options(p, *, seed=True):
                    help="global descriptor (default: gist)")
     p.add_argument("--method", default="spectral", choices=choices.CLUSTER_METHODS,
                    help="clustering (default: spectral); downsample = keep every k-th image")
-    p.add_argument("--n-clusters", type=POS_INT, help="clusters n_c (default: 5%% of the map images)")
+    p.add_argument("--n-clusters", type=POS_INT, help="clusters n_c (default: round(sqrt(N)) for N map images)")
     p.add_argument("--metric", default="euclidean", choices=choices.METRICS,
                    help="distance for clustering and localisation (default: euclidean)")
     if seed:  # `evaluate` already has --seed (for --train)
@@ -182,5 +182,6 @@ def compact_inputs(args):
 def n_clusters_from_args(args, n_map: int) -> int:
     if args.n_clusters is not None:
         return args.n_clusters
-    # paper A's compact maps keep 1-12 % of the images; 5 % (at least 2) is the middle
-    return max(2, min(n_map, round(0.05 * n_map)))
+    from ..hierarchical import default_n_clusters
+
+    return default_n_clusters(max(n_map, 1))  # round(sqrt(N)): coarse and fine step balanced

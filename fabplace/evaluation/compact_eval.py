@@ -25,9 +25,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..compact import CompactMap, build_compact_map
+from ..compact import CompactMap, as_descriptors, build_compact_map
 from ..encoder import descriptor_input
-from ..hierarchical import HierarchicalLocalizer, brute_force_localize
+from ..hierarchical import HierarchicalLocalizer, brute_force_localize, default_n_clusters
 from ..images import DEFAULT_MAX_SIDE, read_image
 from ..presets import PRESET_DESCRIPTOR_PARAMS
 from ..progress import progress_bar
@@ -423,9 +423,21 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
-def evaluate_compact(split: LocalizationSplit, map_descriptors, query_descriptors, *, n_clusters: int,
-                     method: str = "spectral", metric: str = "euclidean", top_k: int = 1,
-                     random_state=0) -> tuple[CompactMap, dict]:
+def _interleaved_median(fns, repeats):
+    """Run each function ``repeats`` times, interleaved; first outputs and median seconds."""
+    outs, times = [None] * len(fns), [[] for _ in fns]
+    for r in range(repeats):
+        for i, fn in enumerate(fns):
+            out, t = _timed(fn)
+            times[i].append(t)
+            if r == 0:
+                outs[i] = out
+    return outs, [float(np.median(t)) for t in times]
+
+
+def evaluate_compact(split: LocalizationSplit, map_descriptors, query_descriptors, *, n_clusters=None,
+                     method: str = "spectral", metric: str = "euclidean", top_k=1,
+                     miss_rate: float = 0.1, random_state=0, repeats: int = 5) -> tuple[CompactMap, dict]:
     """Hierarchical vs flat localisation of the queries of a split.
 
     Parameters
@@ -433,40 +445,69 @@ def evaluate_compact(split: LocalizationSplit, map_descriptors, query_descriptor
     split : LocalizationSplit
     map_descriptors : ndarray of shape (n_map, D)
     query_descriptors : ndarray of shape (n_query, D)
-    n_clusters : int
+    n_clusters : int, optional
+        Default :func:`fabplace.hierarchical.default_n_clusters` (round(sqrt(n_map))).
     method : {"spectral", "som", "downsample"}
     metric : {"euclidean", "cosine", "correlation"}
-    top_k : int
-        Clusters searched in the fine step.
+    top_k : int or "auto"
+        Clusters searched in the fine step ("auto": the calibrated gap rule of
+        :class:`~fabplace.hierarchical.HierarchicalLocalizer`).
+    miss_rate : float in (0, 1), default=0.1
+        With ``top_k="auto"``: target fraction of the map's own images whose nearest other
+        image is in an unsearched cluster.
     random_state : int
+    repeats : int >= 1, default=5
+        Timing: the flat and the hierarchical localisation of all queries (one batch each)
+        are run ``repeats`` times, interleaved; the median is reported.
 
     Returns
     -------
     compact_map : CompactMap
     metrics : dict
         Accuracy (tolerance and strict), cluster hit rate, distance evaluations and time per
-        query, for the hierarchical and the flat (brute-force) localisation, plus
-        :func:`cluster_summary`.
+        query, for the hierarchical and the flat (brute-force) localisation, their ratios,
+        plus :func:`cluster_summary`. Building the map and calibrating "auto" count in
+        ``build_seconds``, not in the query time.
     """
-    cm, build_s = _timed(lambda: build_compact_map(map_descriptors, n_clusters, method=method, metric=metric,
-                                                   random_state=random_state))
-    hier, t_h = _timed(lambda: HierarchicalLocalizer(cm, top_k=top_k).localize(query_descriptors))
-    flat, t_f = _timed(lambda: brute_force_localize(query_descriptors, map_descriptors, metric))
+    if isinstance(repeats, bool) or not isinstance(repeats, (int, np.integer)) or repeats < 1:
+        raise ValueError(f"repeats must be an integer >= 1; got {repeats!r}")
+    n_map = len(split.map_images)
+    if n_clusters is None:
+        n_clusters = default_n_clusters(max(n_map, 1))
+
+    def build():
+        cm = build_compact_map(map_descriptors, n_clusters, method=method, metric=metric,
+                               random_state=random_state)
+        return cm, HierarchicalLocalizer(cm, top_k=top_k, miss_rate=miss_rate, random_state=random_state)
+
+    (cm, loc), build_s = _timed(build)
+    Q = as_descriptors(query_descriptors, "query descriptors", n_features=cm.n_features, allow_empty=True)
+    (hier, flat), (t_h, t_f) = _interleaved_median(
+        [lambda: loc.localize(Q), lambda: brute_force_localize(Q, map_descriptors, metric)], int(repeats))
     gt, strict = split.ground_truth, split.strict_ground_truth
     nq = max(len(split.query_images), 1)
     # a query has several true images: a cluster hit = any of them lies in a searched cluster
     hit_rate = cluster_hit_rate(hier.clusters, cm.labels, gt) if gt.shape[0] else float("nan")
+    searched = (hier.clusters >= 0).sum(axis=1)
+    acc, flat_acc = top1_accuracy(hier.map_index, gt), top1_accuracy(flat.map_index, gt)
     m = {
         "protocol": split.protocol, "tolerance": split.tolerance,
-        "n_map": len(split.map_images), "n_query": len(split.query_images), "top_k": int(top_k),
-        "accuracy": top1_accuracy(hier.map_index, gt),
+        "n_map": n_map, "n_query": len(split.query_images), "top_k": top_k if top_k == "auto" else int(top_k),
+        "miss_rate": float(miss_rate) if top_k == "auto" else None, "gap_ratio": loc.gap_ratio,
+        "clusters_searched_mean": float(searched.mean()) if len(hier) else 0.0,
+        "clusters_searched_max": int(searched.max()) if len(hier) else 0,
+        "accuracy": acc,
         "accuracy_strict": top1_accuracy(hier.map_index, strict),
-        "flat_accuracy": top1_accuracy(flat.map_index, gt),
+        "flat_accuracy": flat_acc,
         "flat_accuracy_strict": top1_accuracy(flat.map_index, strict),
+        "accuracy_ratio": acc / flat_acc if flat_acc > 0 else float("nan"),
+        "nearest_neighbour_recall": float(np.mean(hier.map_index == flat.map_index)) if len(hier) else float("nan"),
         "cluster_hit_rate": hit_rate,
         "distance_evaluations_per_query": float(hier.n_distance_evaluations.mean()) if len(hier) else 0.0,
-        "flat_distance_evaluations_per_query": float(len(split.map_images)),
+        "flat_distance_evaluations_per_query": float(n_map),
         "ms_per_query": 1e3 * t_h / nq, "flat_ms_per_query": 1e3 * t_f / nq,
+        "time_ratio": t_h / t_f if t_f > 0 else float("nan"),
+        "timing": f"one batch of all queries, median of {int(repeats)} interleaved repeats",
         "build_seconds": build_s,
         **{f"map_{k}": v for k, v in cluster_summary(cm).items()},
     }

@@ -65,6 +65,8 @@ def _method_label(config: dict, kind: str) -> str:
         parts.append(f"{d['name']} x{w:g}")
     if int(seq["length"]) > 0:
         parts.append(f"sequence {int(seq['length'])}")
+    if int((config.get("adaptation") or {}).get("after", 0)) > 0:
+        parts.append(f"adapted after {int(config['adaptation']['after'])}")
     return " + ".join(parts)
 
 
@@ -184,7 +186,17 @@ def evaluate_dataset(
     config, descriptor = settings.config, settings.descriptor
     Path(out_dir).mkdir(parents=True, exist_ok=True)  # fail before the work, not after
     t_start = time.perf_counter()
-    evaluation = RUNNERS[dataset.kind](dataset, models, settings, observations)
+    adapt_after = int(config["adaptation"]["after"])
+    if adapt_after and dataset.kind != "sequence":
+        raise ValueError(f"adaptation.after refits the models on an online run's first frames; {dataset.name} "
+                         "is a traverses dataset: fit them on its reference run with --adapt instead")
+    if adapt_after:  # online: refit on the first N frames, go on with the adapted models
+        from .online_adapt import check_adapt_after, evaluate_sequence_adapted
+
+        check_adapt_after(adapt_after, models, config)
+        evaluation = evaluate_sequence_adapted(dataset, models, settings, observations)
+    else:
+        evaluation = RUNNERS[dataset.kind](dataset, models, settings, observations)
     metrics: dict[str, Any] = {
         "dataset": dataset.name,
         "kind": dataset.kind,

@@ -252,7 +252,7 @@ def _median_ms(ms: np.ndarray) -> float:
     return float(np.median(ms)) if ms.size else float("nan")
 
 
-def _align_places_to_frames(results, place_frames) -> list:
+def align_places_to_frames(results, place_frames) -> list:
     """Re-index each result's log posterior from places to frames (column ``1 + frame``).
 
     With skipped frames, place ``j`` is no longer frame ``j``; the metrics and plots index
@@ -309,7 +309,46 @@ def evaluate_sequence(dataset, models, settings: EvaluationSettings, observation
     results = run_sequence(detector, obs, feats if lc["geometric_verification"] else None,
                            descriptors=descs, progress=settings.progress, skipped=skipped)
     if skipped:
-        results = _align_places_to_frames(results, fabmap.place_frames_)
+        results = align_places_to_frames(results, fabmap.place_frames_)
+    return score_sequence_run(dataset, settings, results, features=feats, encode_ms=enc_ms,
+                              skipped=skipped, batch=batch)
+
+
+def score_sequence_run(dataset, settings: EvaluationSettings, results, *, features, encode_ms: float,
+                       skipped: dict, batch: EncodedImages | None = None, extra_metrics: dict | None = None,
+                       encoder=None) -> Evaluation:
+    """Score an online run over a sequence dataset: metrics, detections, curves, posterior matrix.
+
+    The one scoring of sequence runs, shared by :func:`evaluate_sequence` and the adapted
+    online run (:func:`fabplace.evaluation.online_adapt.evaluate_sequence_adapted`).
+
+    Parameters
+    ----------
+    dataset : Dataset
+        Of kind ``"sequence"``.
+    settings : EvaluationSettings
+    results : list of LoopClosureResult
+        One per frame, log posteriors indexed by frame (:func:`align_places_to_frames`).
+    features : sequence of Features
+        Of the frames (for the extraction report).
+    encode_ms : float
+        Median (or mean) encoding time per image.
+    skipped : dict of int to str
+        Frames skipped as bad images, with the reason.
+    batch : EncodedImages, optional
+        The encoding batch, when the frames were encoded in one.
+    extra_metrics : dict, optional
+        Added to ``metrics`` (e.g. ``models`` and ``adaptation``).
+    encoder : ObservationEncoder, optional
+        The encoder of the extraction report (default ``settings.encoder``).
+
+    Returns
+    -------
+    Evaluation
+        Scored with the tolerance (``tolerant``) and strictly (tolerance 0).
+    """
+    lc = settings.config["loop_closure"]
+    images = dataset.map_images
     gt = dataset.ground_truth
     scored = {name: sequence_metrics(results, gt, tolerance=tol, threshold=lc["threshold"],
                                      recall_at=settings.recall_at)
@@ -323,10 +362,12 @@ def evaluate_sequence(dataset, models, settings: EvaluationSettings, observation
         **main.figures,
         "strict": dict(scored["strict"].figures),
         "median_ms_per_query": ms,
-        "median_ms_encode_per_image": enc_ms,
-        "extraction": extraction_report(settings.encoder, images, feats, batch),
+        "median_ms_encode_per_image": encode_ms,
+        "extraction": extraction_report(encoder if encoder is not None else settings.encoder,
+                                        images, features, batch),
         "n_geometric_checks": len(gv),
         "n_geometric_passed": int(sum(g.accepted for g in gv)),
+        **(extra_metrics or {}),
     }
     # a recording's frames carry their timestamps (as `fabplace run` writes them); image
     # folders have none, and their cells stay empty, as in `run`
@@ -349,9 +390,12 @@ def evaluate_sequence(dataset, models, settings: EvaluationSettings, observation
         for r in results:
             if r.log_posterior is not None and r.log_posterior.size > 1:
                 post[r.frame, : r.log_posterior.size - 1] = np.exp(r.log_posterior[1:])
+    skipped_images = (_skipped_list(batch, images, "frames") if batch is not None else
+                      [{"run": "frames", "index": int(i), "image": Path(images[i]).name, "reason": why}
+                       for i, why in sorted(skipped.items())])
     return Evaluation(
         kind="sequence", metrics=metrics, rows=rows, detections=detections,
-        skipped_images=_skipped_list(batch, images, "frames"),
+        skipped_images=skipped_images,
         curves={f"tolerance {settings.tolerance}": main.curve, "strict": scored["strict"].curve},
         posterior=post, ground_truth=np.asarray(gt, dtype=bool),
         plot_detections=np.array([r.best_frame if r.accepted else -1 for r in results]),

@@ -11,12 +11,24 @@ Their metrics (position error, cluster hit rate, place accuracy) are in
 """
 from .cluster_fabmap import HierarchicalComparison, HierarchicalFabMap, HierarchicalMatch, build_cluster_fabmap
 from .environment import EnvironmentLocalizer, EnvironmentResult, select_environment
-from .localizer import HierarchicalLocalizer, LocalizationResult, brute_force_localize
+from .localizer import (
+    HierarchicalLocalizer,
+    LocalizationResult,
+    brute_force_localize,
+    calibrate_gap_ratio,
+    clusters_searched,
+    default_n_clusters,
+    fine_step_per_query,
+)
 
 __all__ = [
     "LocalizationResult",
     "HierarchicalLocalizer",
     "brute_force_localize",
+    "fine_step_per_query",
+    "clusters_searched",
+    "calibrate_gap_ratio",
+    "default_n_clusters",
     "select_environment",
     "EnvironmentResult",
     "EnvironmentLocalizer",

@@ -1,7 +1,10 @@
 """Coarse-to-fine localisation of global descriptors in a compact map (paper A; ALGORITHMS.md 16-17).
 
-1. coarse: the top-K cluster representatives nearest to the query;
-2. fine: the nearest member image inside those clusters;
+1. coarse: the top-K cluster representatives nearest to the query (K fixed, or per query by
+   the calibrated gap rule: :func:`clusters_searched`, :func:`calibrate_gap_ratio`);
+2. fine: the nearest member image inside those clusters, batched: the queries are grouped
+   by searched cluster and each cluster takes one distance call (:func:`coarse_to_fine`;
+   :func:`fine_step_per_query` is the per-query reference it equals);
 3. the position estimate is that image's capture position.
 
 Also the flat reference, :func:`brute_force_localize`. Cost is counted in distance
@@ -24,7 +27,8 @@ from ..descriptors.distances import check_metric, pairwise_distances
 logger = logging.getLogger(__name__)
 
 __all__ = ["LocalizationResult", "HierarchicalLocalizer", "brute_force_localize", "check_top_k",
-           "top_k_columns", "coarse_to_fine"]
+           "top_k_columns", "coarse_to_fine", "fine_step_per_query", "clusters_searched",
+           "calibrate_gap_ratio", "default_n_clusters"]
 
 
 def check_top_k(top_k) -> int:
@@ -84,53 +88,248 @@ def _empty_result(k):
                               np.zeros((0, k)))
 
 
-def coarse_to_fine(cm: CompactMap, Q, D_rep, top_k) -> LocalizationResult:
-    """Fine step given the query-representative distances ``D_rep`` (n_q, n_c)."""
+def clusters_searched(D_rep, ratio) -> np.ndarray:
+    """Adaptive number of clusters per query: the gap rule.
+
+    Query i searches every cluster whose representative is at most ``ratio`` times as far as
+    its nearest one: ``k_i = #{a : D_rep[i, a] <= ratio * min_b D_rep[i, b]}``. The searched
+    clusters are the k_i nearest (a prefix of the coarse order), so k_i in [1, n_c] and a
+    larger ``ratio`` never searches fewer clusters.
+
+    Parameters
+    ----------
+    D_rep : ndarray of float, shape (n_q, n_c)
+        Query-representative distances (n_c >= 1).
+    ratio : float >= 1
+        From :func:`calibrate_gap_ratio` (inf searches every cluster).
+
+    Returns
+    -------
+    ndarray of int64, shape (n_q,)
+    """
+    ratio = float(ratio)
+    if not ratio >= 1.0:
+        raise ValueError(f"ratio must be >= 1 (or inf); got {ratio!r}")
+    D = np.asarray(D_rep, dtype=np.float64)
+    if D.ndim != 2 or D.shape[1] == 0:
+        raise ValueError(f"D_rep must have shape (n_q, n_c) with n_c >= 1; got {D.shape}")
+    if D.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64)
+    d1 = D.min(axis=1, keepdims=True)
+    if np.isinf(ratio):
+        return np.full(D.shape[0], D.shape[1], dtype=np.int64)
+    return np.count_nonzero(D <= ratio * d1, axis=1).astype(np.int64).clip(1, None)
+
+
+def calibrate_gap_ratio(cm: CompactMap, *, miss_rate=0.1, n_samples=500, random_state=0) -> float:
+    """Gap ratio of :func:`clusters_searched` from the map itself (leave-one-out).
+
+    Each of up to ``n_samples`` sampled map images stands in for a query: its nearest *other*
+    map image is the match, and its own cluster's representative is recomputed without it
+    (a query is not in the map). The ratio, for that pseudo-query, between the distance to
+    the representative of the match's cluster and the distance to the nearest
+    representative is the smallest gap ratio that still searches the match's cluster. The
+    result is the ``1 - miss_rate`` quantile of these ratios: the match's cluster is searched
+    for a fraction ``1 - miss_rate`` of the map's own images. Queries far from the map (a
+    small nearest-representative distance relative to the gaps does not hold) search more
+    clusters, since the rule is relative to each query's nearest representative.
+
+    Parameters
+    ----------
+    cm : CompactMap
+    miss_rate : float in (0, 1), default=0.1
+        Target fraction of pseudo-queries whose match's cluster is not searched.
+    n_samples : int >= 1, default=500
+        Map images used as pseudo-queries (all of them when the map has fewer).
+    random_state : int, Generator or None, default=0
+
+    Returns
+    -------
+    float >= 1
+        1.0 for a map with one cluster or one assigned image.
+    """
+    miss_rate = float(miss_rate)
+    if not 0.0 < miss_rate < 1.0:
+        raise ValueError(f"miss_rate must be in (0, 1); got {miss_rate!r}")
+    if isinstance(n_samples, (bool, np.bool_)) or not isinstance(n_samples, numbers.Integral) \
+            or n_samples < 1:
+        raise ValueError(f"n_samples must be an integer >= 1; got {n_samples!r}")
+    assigned = cm.indices
+    if cm.n_clusters == 1 or assigned.size < 2:
+        return 1.0
+    rng = np.random.default_rng(random_state)
+    m = min(int(n_samples), assigned.size)
+    P = np.sort(rng.choice(assigned, size=m, replace=False))
+    X = cm.descriptors
+    XP = X[P]
+    match = _nearest_other(XP, P, X, assigned, cm.metric)
+    D_rep = pairwise_distances(XP, cm.representatives, cm.metric)
+    # leave-one-out: the pseudo-query's own representative without it
+    own = cm.labels[P]
+    n_own = cm.cluster_sizes[own]
+    rows = np.arange(m)
+    multi = n_own > 1
+    loo = (cm.representatives[own[multi]] * n_own[multi, None] - XP[multi]) / (n_own[multi, None] - 1)
+    D_rep[rows[multi], own[multi]] = np.diagonal(pairwise_distances(XP[multi], loo, cm.metric)) \
+        if multi.any() else np.zeros(0)
+    D_rep[rows[~multi], own[~multi]] = np.inf  # a singleton without its image is empty
+    d1 = D_rep.min(axis=1)
+    d_match = D_rep[rows, cm.labels[match]]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(d_match <= d1, 1.0, d_match / d1)  # d1 = 0 < d_match: inf
+    q = float(np.quantile(ratio, 1.0 - miss_rate, method="higher"))
+    logger.debug("gap ratio %.4g from %d pseudo-queries (miss rate %.3g)", q, m, miss_rate)
+    return max(q, 1.0)
+
+
+def _nearest_other(XP, P, X, assigned, metric, block=2_000_000):
+    """Nearest assigned map image of each row of ``XP`` (map images ``P``), itself excluded.
+
+    Euclidean distances are ranked by the BLAS expansion |x|^2 + |y|^2 - 2 x.y (this only
+    picks the match; its distances are recomputed exactly by the caller).
+    """
+    Y = X[assigned]
+    out = np.empty(P.size, dtype=np.int64)
+    step = max(1, block // max(Y.shape[0], 1))
+    yy = np.einsum("ij,ij->i", Y, Y) if metric == "euclidean" else None
+    for s in range(0, P.size, step):
+        A = XP[s:s + step]
+        if metric == "euclidean":
+            D = yy[None, :] - 2.0 * (A @ Y.T)  # + |a|^2, constant per row
+        else:
+            D = pairwise_distances(A, Y, metric)
+        D[assigned[None, :] == P[s:s + step, None]] = np.inf
+        out[s:s + step] = assigned[np.argmin(D, axis=1)]
+    return out
+
+
+def _sorted_members(cm: CompactMap) -> np.ndarray:
+    """Map descriptors in cluster order (cluster a = rows indptr[a]:indptr[a + 1])."""
+    return np.ascontiguousarray(cm.descriptors[cm.indices])
+
+
+def coarse_to_fine(cm: CompactMap, Q, D_rep, top_k, *, n_search=None,
+                   members=None) -> LocalizationResult:
+    """Batched fine step given the query-representative distances ``D_rep`` (n_q, n_c).
+
+    Query i searches its ``n_search[i]`` nearest clusters (default ``top_k`` for every
+    query, clipped to n_c). The queries are grouped by searched cluster: one distance call
+    per cluster over its members and all the queries sent to it, not one per query. The
+    result equals :func:`fine_step_per_query` exactly.
+
+    Parameters
+    ----------
+    cm : CompactMap
+    Q : ndarray of float64, shape (n_q, D)
+        Validated queries.
+    D_rep : ndarray of float64, shape (n_q, n_c)
+    top_k : int >= 1
+    n_search : ndarray of int, shape (n_q,), optional
+        Clusters searched per query (each clipped to [1, n_c]); overrides ``top_k``.
+    members : ndarray of float64, shape (n_assigned, D), optional
+        ``cm.descriptors[cm.indices]``, cached by the caller.
+
+    Returns
+    -------
+    LocalizationResult
+        ``clusters`` has K = max searched columns; -1 / inf pad the rows of queries that
+        searched fewer.
+    """
     n_q, n_c = D_rep.shape
-    k = min(top_k, n_c)
+    if n_search is None:
+        ks = np.full(n_q, min(top_k, n_c), dtype=np.int64)
+    else:
+        ks = np.clip(np.asarray(n_search, dtype=np.int64), 1, n_c)
+        if ks.shape != (n_q,):
+            raise ValueError(f"n_search must have shape ({n_q},); got {ks.shape}")
+    k = int(ks.max()) if n_q else min(top_k, n_c)
     if n_q == 0:
         return _empty_result(k)
     sizes = cm.cluster_sizes
     first = cm.indices[cm.indptr[:-1]]  # smallest member (the only one of a singleton)
-    chosen_idx = top_k_columns(D_rep, k, first)
-    rows = np.arange(n_q)
-    chosen = np.zeros((n_q, n_c), dtype=bool)
-    chosen[rows[:, None], chosen_idx] = True
+    order = top_k_columns(D_rep, k, first)
+    searched = np.arange(k)[None, :] < ks[:, None]
+    qi, pos = np.nonzero(searched)
+    ca = order[qi, pos]
+    n_eval = n_c + np.bincount(qi, weights=np.where(sizes[ca] > 1, sizes[ca], 0),
+                               minlength=n_q).astype(np.int64)
+    one = sizes[ca] == 1
+    # candidates (query, distance, image): a singleton's representative is its image, so its
+    # distance is the coarse one; every other searched cluster gives each of its queries one
+    cand_q, cand_d, cand_j = [qi[one]], [D_rep[qi[one], ca[one]]], [first[ca[one]]]
+    qi, ca = qi[~one], ca[~one]
+    if qi.size:
+        Xs = _sorted_members(cm) if members is None else members
+        g = np.argsort(ca, kind="stable")
+        qi, ca = qi[g], ca[g]
+        bounds = np.flatnonzero(np.diff(ca)) + 1
+        euclidean = cm.metric == "euclidean"
+        if euclidean:  # the inputs are validated: the kernel pairwise_distances calls, directly
+            from scipy.spatial.distance import cdist
+        for sel, a in zip(np.split(qi, bounds), ca[np.concatenate(([0], bounds))]):
+            lo, hi = cm.indptr[a], cm.indptr[a + 1]
+            D = cdist(Q[sel], Xs[lo:hi], "euclidean") if euclidean else \
+                pairwise_distances(Q[sel], Xs[lo:hi], cm.metric)
+            arg = np.argmin(D, axis=1)  # members in increasing image order: ties -> smaller
+            cand_q.append(sel)
+            cand_d.append(D[np.arange(sel.size), arg])
+            cand_j.append(cm.indices[lo + arg])
+    cq, cd, cj = (np.concatenate(c) for c in (cand_q, cand_d, cand_j))
+    # per query: the smallest distance, then among equal ones the smallest image index
     best_d = np.full(n_q, np.inf)
+    np.minimum.at(best_d, cq, cd)
+    tie = cd == best_d[cq]
     best_j = np.full(n_q, np.iinfo(np.int64).max, dtype=np.int64)
-    n_eval = np.full(n_q, n_c, dtype=np.int64)
-
-    single = np.flatnonzero(sizes == 1)
-    if single.size:
-        # columns in increasing image order so argmin breaks ties towards the smaller image
-        single = single[np.argsort(first[single], kind="stable")]
-        D = np.where(chosen[:, single], D_rep[:, single], np.inf)
-        arg = np.argmin(D, axis=1)
-        d = D[rows, arg]
-        has = np.isfinite(d)
-        best_d[has] = d[has]
-        best_j[has] = first[single[arg[has]]]
-
-    X = cm.descriptors
-    for a in np.flatnonzero(chosen.any(axis=0) & (sizes > 1)):
-        sel = np.flatnonzero(chosen[:, a])
-        mem = cm.members(a)
-        D = pairwise_distances(Q[sel], X[mem], cm.metric)
-        arg = np.argmin(D, axis=1)
-        d = D[np.arange(sel.size), arg]
-        j = mem[arg]
-        better = (d < best_d[sel]) | ((d == best_d[sel]) & (j < best_j[sel]))
-        best_d[sel[better]] = d[better]
-        best_j[sel[better]] = j[better]
-        n_eval[sel] += mem.size
+    np.minimum.at(best_j, cq[tie], cj[tie])
+    clusters = np.where(searched, order, EXCLUDED).astype(np.int64)
+    rep_dist = np.where(searched, np.take_along_axis(D_rep, order, axis=1), np.inf)
     return LocalizationResult(
         map_index=best_j,
         cluster=cm.labels[best_j].astype(np.int64),
         distance=best_d,
         n_distance_evaluations=n_eval,
-        clusters=chosen_idx.astype(np.int64),
-        cluster_distance=np.take_along_axis(D_rep, chosen_idx, axis=1),
+        clusters=clusters,
+        cluster_distance=rep_dist,
     )
+
+
+def fine_step_per_query(cm: CompactMap, Q, clusters) -> LocalizationResult:
+    """Reference fine step: one distance call per query over its searched clusters' members.
+
+    Parameters
+    ----------
+    cm : CompactMap
+    Q : array-like of float, shape (n_q, D)
+    clusters : sequence of n_q sequences of int
+        Clusters searched by each query (non-empty).
+
+    Returns
+    -------
+    LocalizationResult
+        ``clusters`` / ``cluster_distance`` padded with -1 / inf; ties go to the smaller
+        image index. Slow: for tests and as the per-query baseline of benchmarks.
+    """
+    Q = as_descriptors(Q, "Q", n_features=cm.n_features, allow_empty=True)
+    n_q = Q.shape[0]
+    if len(clusters) != n_q:
+        raise ValueError(f"clusters must have one entry per query ({n_q}); got {len(clusters)}")
+    k = max((len(c) for c in clusters), default=0)
+    out = [np.zeros(n_q, np.int64), np.zeros(n_q), np.zeros(n_q, np.int64)]
+    cl = np.full((n_q, k), EXCLUDED, dtype=np.int64)
+    cd = np.full((n_q, k), np.inf)
+    sizes = cm.cluster_sizes
+    for i in range(n_q):
+        c = np.asarray(clusters[i], dtype=np.int64)
+        if c.size == 0:
+            raise ValueError(f"query {i} searches no cluster")
+        cand = np.sort(np.concatenate([cm.members(int(a)) for a in c]))
+        d = pairwise_distances(Q[i:i + 1], cm.descriptors[cand], cm.metric)[0]
+        j = int(np.argmin(d))
+        out[0][i], out[1][i] = cand[j], d[j]
+        out[2][i] = cm.n_clusters + int(sizes[c][sizes[c] > 1].sum())
+        cl[i, :c.size] = c
+        cd[i, :c.size] = pairwise_distances(Q[i:i + 1], cm.representatives[c], cm.metric)[0]
+    return LocalizationResult(out[0], cm.labels[out[0]].astype(np.int64), out[1], out[2], cl, cd)
 
 
 class HierarchicalLocalizer:
@@ -139,25 +338,47 @@ class HierarchicalLocalizer:
     Parameters
     ----------
     compact_map : CompactMap
-    top_k : int >= 1, default=1
+    top_k : int >= 1 or "auto", default=1
         Number of nearest clusters searched in the fine step (clipped to n_c; top_k = n_c
-        searches every assigned image, i.e. brute force over them).
+        searches every assigned image, i.e. brute force over them). "auto": an adaptive
+        number per query, the gap rule of :func:`clusters_searched` with the ratio of
+        :func:`calibrate_gap_ratio` (computed once, from the map).
+    miss_rate : float in (0, 1), default=0.1
+        With "auto": the target fraction of the map's own images (as leave-one-out
+        pseudo-queries) whose nearest other image lies in an unsearched cluster.
+    n_calibration : int >= 1, default=500
+        With "auto": map images used as pseudo-queries.
+    random_state : int, Generator or None, default=0
+        With "auto": which map images are sampled.
+
+    Attributes
+    ----------
+    gap_ratio : float or None
+        The calibrated ratio ("auto"), else None.
 
     Notes
     -----
     Ties (equal distances) go, in the coarse step, to the cluster whose first member has the
     smaller image index and, in the fine step, to the smaller image index; so singleton
-    clusters give exactly :func:`brute_force_localize`, ties included.
+    clusters give exactly :func:`brute_force_localize`, ties included. The fine step is
+    batched (:func:`coarse_to_fine`): one distance call per searched cluster, over a copy of
+    the assigned descriptors in cluster order kept by the localizer (n_assigned x D float64).
     """
 
-    def __init__(self, compact_map, *, top_k=1):
+    def __init__(self, compact_map, *, top_k=1, miss_rate=0.1, n_calibration=500, random_state=0):
         if not isinstance(compact_map, CompactMap):
             raise TypeError(f"compact_map must be a CompactMap; got {type(compact_map).__name__}")
         self.compact_map = compact_map
-        self.top_k = check_top_k(top_k)
+        self.adaptive = isinstance(top_k, str) and top_k == "auto"
+        self.top_k = "auto" if self.adaptive else check_top_k(top_k)
+        self.gap_ratio = None
+        if self.adaptive:
+            self.gap_ratio = calibrate_gap_ratio(compact_map, miss_rate=miss_rate,
+                                                 n_samples=n_calibration, random_state=random_state)
+        self._members = _sorted_members(compact_map)
 
     def __repr__(self) -> str:
-        return f"HierarchicalLocalizer({self.compact_map!r}, top_k={self.top_k})"
+        return f"HierarchicalLocalizer({self.compact_map!r}, top_k={self.top_k!r})"
 
     def localize(self, Q) -> LocalizationResult:
         """Localise queries.
@@ -170,11 +391,36 @@ class HierarchicalLocalizer:
         Returns
         -------
         LocalizationResult
+            With ``top_k="auto"``, ``clusters`` has as many columns as the most clusters
+            any query searched, padded with -1 (``cluster_distance`` with inf).
         """
         cm = self.compact_map
         Q = as_descriptors(Q, "Q", n_features=cm.n_features, allow_empty=True)
         D_rep = pairwise_distances(Q, cm.representatives, cm.metric)
-        return coarse_to_fine(cm, Q, D_rep, self.top_k)
+        if self.adaptive:
+            ks = clusters_searched(D_rep, self.gap_ratio) if Q.shape[0] else None
+            return coarse_to_fine(cm, Q, D_rep, 1, n_search=ks, members=self._members)
+        return coarse_to_fine(cm, Q, D_rep, self.top_k, members=self._members)
+
+
+def default_n_clusters(n_images) -> int:
+    """Default number of clusters of a compact map: round(sqrt(N)), in [1, N].
+
+    With n_c = sqrt(N) clusters of about sqrt(N) images, a query searching k clusters costs
+    about (k + 1) sqrt(N) distances instead of N: the coarse and the fine step are balanced.
+
+    Parameters
+    ----------
+    n_images : int >= 1
+
+    Returns
+    -------
+    int
+    """
+    if isinstance(n_images, (bool, np.bool_)) or not isinstance(n_images, numbers.Integral) \
+            or n_images < 1:
+        raise ValueError(f"n_images must be an integer >= 1; got {n_images!r}")
+    return int(min(n_images, max(1, round(float(np.sqrt(n_images))))))
 
 
 def brute_force_localize(Q, descriptors, metric="euclidean") -> LocalizationResult:

@@ -60,6 +60,11 @@ def add_parser(sub) -> None:
                    "openFABMAP's ChowLiuTree .yml) for --observations")
     p.add_argument("--adapt", action="store_true",
                    help="with --map-observations: learn the Chow-Liu tree from the map rows (never the queries)")
+    p.add_argument("--adapt-after", type=NONNEG_INT, metavar="N",
+                   help="images: process the first N frames with the models as given, then refit the "
+                        "global-descriptor binarizers and the Chow-Liu tree on those N frames only (the "
+                        "vocabulary stays), rebuild the map from them and go on with the adapted models "
+                        "(configuration key adaptation.after; default 0 = off)")
     p.add_argument("--checkpoint-every", type=NONNEG_INT, default=0, metavar="N",
                    help="images: save the run so far to OUT/checkpoint.npz every N frames (atomically), so "
                         "that --resume can continue it after a crash or kill (default 0: no checkpoints)")
@@ -85,7 +90,12 @@ def run(args) -> int:
     from ...verification_store import VerificationStore
 
     cfg = config_from_args(args)
+    if getattr(args, "adapt_after", None) is not None:
+        cfg["adaptation"]["after"] = int(args.adapt_after)
     if is_matrix_file(getattr(args, "observations", None)):
+        if int(cfg["adaptation"]["after"]):
+            raise SystemExit("fabplace run: --adapt-after refits the models on the first frames of an image "
+                             "run; with --observations FILE use --map-observations M --adapt")
         if getattr(args, "checkpoint_every", None) or getattr(args, "resume", False):
             raise SystemExit("fabplace run: --checkpoint-every and --resume are for image folders; a run over "
                              "observation matrices (--observations FILE) is one batch comparison")
@@ -113,6 +123,14 @@ def run(args) -> int:
     models.encoder = with_assignment(models.encoder, cfg)  # words.assignment / k / ratio
     gv = cfg["loop_closure"]["geometric_verification"]
     descriptor = build_descriptor(cfg, "sequence")
+    adapt_after = int(cfg["adaptation"]["after"])
+    if adapt_after:
+        from ...evaluation.online_adapt import check_adapt_after
+
+        try:
+            check_adapt_after(adapt_after, models, cfg)
+        except ValueError as exc:
+            raise SystemExit(f"fabplace run: --adapt-after: {exc}") from exc
     fabmap = build_fabmap(models.tree, cfg, models.training_observations)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -132,14 +150,26 @@ def run(args) -> int:
         if not ckpt.is_file():
             raise SystemExit(f"fabplace run: --resume: no checkpoint in {out} ({ckpt.name}); run without --resume")
         notes: dict = {}
-        detector, results = load_run_checkpoint(ckpt, fabmap, fingerprint, verification_store_path=store_path,
-                                                extra=notes)
+        if adapt_after:
+            from ...evaluation.online_adapt import load_adapted_checkpoint
+
+            detector, results = load_adapted_checkpoint(ckpt, models, cfg, adapt_after, fingerprint,
+                                                        verification_store_path=store_path, extra=notes)
+        else:
+            detector, results = load_run_checkpoint(ckpt, fabmap, fingerprint, verification_store_path=store_path,
+                                                    extra=notes)
         logger.info("resuming at frame %d of %s from %s", len(results), source.expected_count() or "?", ckpt)
     else:
         if ckpt.exists():
             raise SystemExit(f"fabplace run: {ckpt} holds an unfinished run; continue it with --resume, "
                              "or delete it to start again")
-        detector = build_detector(fabmap, cfg, verification_store=VerificationStore(store_path) if gv else None)
+        if adapt_after:
+            from ...evaluation.online_adapt import OnlineAdaptation
+
+            detector = OnlineAdaptation(models, cfg, adapt_after, verification_store_path=store_path,
+                                        verification_store=VerificationStore(store_path) if gv else None)
+        else:
+            detector = build_detector(fabmap, cfg, verification_store=VerificationStore(store_path) if gv else None)
         results = []
     skipped: dict[int, str] = {}  # frame -> why it was skipped (--on-bad-image skip)
     if getattr(args, "resume", False):  # the reasons of frames skipped before the checkpoint
@@ -163,9 +193,12 @@ def run(args) -> int:
     clock = FrameClock(lambda frame: models.encoder.load_image(frame.load())[0],
                        total=None if expected is None else expected - start)
     # a resumed run re-reads the frames before the checkpoint for their names only (no decoding)
-    frames = encode_frames(models.encoder, clock.watch_source(tracked(source.frames(skip=start)), skip=start),
-                           descriptor=descriptor, features=gv, start=start, on_bad_image=args.on_bad_image,
-                           skipped=skipped, downscaled=downscaled)
+    encode = encode_frames
+    if adapt_after:  # words and raw descriptors: the adaptation binarises them with its current models
+        from ...evaluation.online_adapt import encode_frame_parts as encode
+    frames = encode(models.encoder, clock.watch_source(tracked(source.frames(skip=start)), skip=start),
+                    descriptor=descriptor, features=gv, start=start, on_bad_image=args.on_bad_image,
+                    skipped=skipped, downscaled=downscaled)
     results = run_frames(detector, clock.watch_results(frames), start=start, total=expected, results=results,
                          checkpoint_every=every, progress=not args.quiet,
                          on_checkpoint=clock.untimed(lambda det, res: save_run_checkpoint(
@@ -181,6 +214,11 @@ def run(args) -> int:
          "probability": r.probability, "new_place_probability": r.new_place_probability,
          "log_odds": r.log_odds, "accepted": r.accepted,
          "status": "skipped" if is_skipped(r) else "ok", "reason": skipped.get(r.frame, "")} for r in results])
+    adaptation = None
+    if adapt_after:  # the map and models in use at the end of the run are the ones saved
+        detector.finish()
+        adaptation = detector.report()
+        fabmap, models = detector.fabmap, detector.models
     # frames still inside the window join the map before it is saved
     detector.flush(keep=0)
     fabmap.save(out / "map.npz")
@@ -202,6 +240,7 @@ def run(args) -> int:
         "extractor": None if extractor is None else extractor.name,
         "max_side": models.encoder.max_side, "variant": cfg["fabmap"]["variant"],
         "geometric_verification": bool(gv), "resumed_at_frame": start,
+        "models": models.source, "adaptation": adaptation,
         **timing_summary(clock.seconds, [] if extractor is None else
                          time_extraction(extractor, clock.sample.values())),
     }
