@@ -10,11 +10,17 @@ Prints a table (median over queries) and optionally writes JSON:
 
 Timed per query (one thread for FabMap, which would otherwise use prange):
 - ``fabmap2_topk``: ``FabMap2.search_pruned(z, 10)``: the exact top 10 with MaxScore pruning
-  over windows of place ids, and normaliser bounds (ALGORITHMS.md section 19),
+  over windows of place ids, membership bitmaps of the common lists, and normaliser bounds
+  (ALGORITHMS.md section 19),
 - ``fabmap2_exhaustive``: ``FabMap2.search(z, 10)``: top 10 + exact normaliser from every
-  posting of the query's words (the baseline). The two are timed interleaved, query by
-  query (``--repeats`` rounds), so that a loaded machine slows both alike;
-  ``topk_over_exhaustive`` is the ratio of their medians. The load average is recorded.
+  posting of the query's words (the baseline). Every size has a map of its own (fed the same
+  batches), and the two are timed interleaved at the end (``--repeats`` rounds; in each
+  round size after size, query by query, both functions in turn), so that a loaded machine
+  slows all alike; ``topk_over_exhaustive`` is the ratio of their medians,
+  ``topk_scaling_rounds`` the ratio across sizes round by round (median, min, max), of wall
+  time and of the thread's CPU time (``time.thread_time``: wall time minus what the
+  scheduler gives other processes, which hits a query of several ms, spanning time
+  slices, far more than a short one). The load average is recorded.
 - ``fabmap2_dense``: ``FabMap2.compare(z)`` (dense (1 + n_places) output, O(n_places)),
 - ``fabmap1``: ``FabMap.compare(z)`` with the exact numba kernel (up to 10k places).
 """
@@ -92,19 +98,39 @@ def median_ms(fn, Q):
     return 1e3 * statistics.median(out)
 
 
-def paired_median_ms(fns, Q, repeats):
-    """Median ms per query of each function, timed interleaved (query by query, round after
-    round) so that the machine's load weighs on all of them alike."""
-    for fn in fns:
-        fn(Q[0])  # warm-up (JIT)
-    out = [[] for _ in fns]
+def interleaved_rounds(cases, repeats):
+    """Per-round median wall and CPU ms per query of each (size, function), timed interleaved:
+    in each round, size after size, query by query, every function in turn, so that a loaded
+    machine weighs on all of them alike (and a ratio across sizes is taken within a round).
+
+    ``cases`` is a list of (functions, queries); returns ``out[case][fn]["wall"|"cpu"]``, a
+    list of one median per round. CPU time is the thread's (``time.thread_time``): unlike wall
+    time it excludes the time the scheduler gives to other processes, which on a loaded
+    machine hits a query of several ms (it spans time slices) far more than a short one.
+    """
+    for fns, Q in cases:
+        for fn in fns:
+            fn(Q[0])  # warm-up (JIT)
+    out = [[{"wall": [], "cpu": []} for _ in fns] for fns, _ in cases]
     for _ in range(repeats):
-        for z in Q:
-            for times, fn in zip(out, fns):
-                t0 = time.perf_counter()
-                fn(z)
-                times.append(time.perf_counter() - t0)
-    return [1e3 * statistics.median(t) for t in out]
+        for c, (fns, Q) in enumerate(cases):
+            times = [([], []) for _ in fns]
+            for z in Q:
+                for f, fn in enumerate(fns):
+                    c0 = time.thread_time()
+                    t0 = time.perf_counter()
+                    fn(z)
+                    times[f][0].append(time.perf_counter() - t0)
+                    times[f][1].append(time.thread_time() - c0)
+            for f in range(len(fns)):
+                out[c][f]["wall"].append(1e3 * statistics.median(times[f][0]))
+                out[c][f]["cpu"].append(1e3 * statistics.median(times[f][1]))
+    return out
+
+
+def spread(values):
+    return {"median": statistics.median(values), "min": min(values), "max": max(values),
+            "per_round": list(values)}
 
 
 def main():
@@ -130,20 +156,30 @@ def main():
             raise SystemExit("fabplace: --places needs sizes >= 1")
         sizes = sorted(set(args.places))
     rows = []
+    scaling, scaling_rounds = {}, {}
     for V in ((1000,) if args.places else (1000, 10000)):
         rng = np.random.default_rng(V)
         p = popularity(V)
         tree = synthetic_tree(V, p, rng)
         f2 = FabMap2(tree, p_obs_given_absent=0.005, new_place="mean_field")
         f1 = FabMap(tree, p_obs_given_absent=0.005, new_place="mean_field")
+        # a map of its own for every size but the largest, fed the same batches, so that the
+        # sizes can be timed interleaved at the end (same places and queries as growing one)
+        own = {n: FabMap2(tree, p_obs_given_absent=0.005, new_place="mean_field")
+               for n in sizes[:-1]}
+        cases, size_rows = [], []
         for n in sizes:
-            t0 = time.perf_counter()
+            build = 0.0
             while f2.n_places < n:
                 P = places(min(5000, n - f2.n_places), p, rng)
+                t0 = time.perf_counter()
                 f2.add(P)
+                build += time.perf_counter() - t0
+                for s_, fm in own.items():
+                    if fm.n_places < s_:
+                        fm.add(P)
                 if n <= 10000 and not args.places:
                     f1.add(P)
-            build = time.perf_counter() - t0
             src = [int(i) for i in rng.integers(0, n, args.queries)]
             Q = np.zeros((args.queries, V), dtype=np.uint8)
             for k, i in enumerate(src):
@@ -152,43 +188,80 @@ def main():
             visited = [f2.query_stats(z)["postings_visited"] for z in Q]
             hits = sum(int(f2.top_k(z, 1)[0][0] == i) for z, i in zip(Q, src))
             pruned = [f2.search_pruned(z, 10) for z in Q]
-            same = all(np.array_equal(r.places, f2.search(z, 10)[0]) for r, z in zip(pruned, Q))
-            topk_ms, exhaustive_ms = paired_median_ms(
-                [functools.partial(f2.search_pruned, k=10), functools.partial(f2.search, k=10)],
-                Q, args.repeats)
+            same = all(np.array_equal(r.places, f2.search(z, 10)[0])
+                       and np.array_equal(r.scores, f2.search(z, 10)[1])
+                       for r, z in zip(pruned, Q))
+            # the accept decision at 0.98: how often the first normaliser bounds straddle it
+            # (then a tighter bound is computed) and how often the exhaustive search decides
+            decided = [f2.search_pruned(z, 10, threshold=0.98) for z in Q]
+            fm_n = own.get(n, f2)
+            cases.append(([functools.partial(fm_n.search_pruned, k=10),
+                           functools.partial(fm_n.search, k=10)], Q))
             row = {
                 "V": V, "n_places": n, "build_s": build,
                 "positive_words_per_query": float(Q.sum(1).mean()),
                 "postings_visited_per_query": float(np.mean(visited)),
                 "postings_bytes_per_place": f2.postings_nbytes / n,
                 "postings_used_bytes_per_place": 4 * f2.postings_nnz / n,
+                "pruned_bitmap_bytes_per_place": f2._index._bm.nbytes / n,
                 "top1_is_source_place": hits / len(src),
-                "fabmap2_topk_ms": topk_ms,
-                "fabmap2_exhaustive_ms": exhaustive_ms,
-                "topk_over_exhaustive": topk_ms / exhaustive_ms,
                 "pruned_equals_exhaustive": bool(same),
-                "pruned_places_scored": float(np.median([r.stats["places_scored"] for r in pruned])),
+                "pruned_places_scored": float(np.median([r.stats["places_scored"]
+                                                         for r in pruned])),
                 "pruned_postings_visited": float(np.median([r.stats["postings_visited"]
                                                             for r in pruned])),
+                "pruned_bits_probed": float(np.median([r.stats["bits_probed"] for r in pruned])),
                 "pruned_windows": float(np.median([r.stats["windows"] for r in pruned])),
+                "pruned_log_normaliser_width": float(np.median(
+                    [r.log_normaliser[1] - r.log_normaliser[0] for r in pruned])),
+                "pruned_refined_rate_at_0.98": float(np.mean([r.stats["refined"]
+                                                              for r in decided])),
+                "pruned_fallback_rate_at_0.98": float(np.mean([r.fell_back for r in decided])),
+                "pruned_decision_equals_exhaustive_at_0.98": bool(all(
+                    r.accepted == bool(np.exp(f2.search(z, 10)[1][0] - f2.search(z, 10)[2])
+                                       >= 0.98) for r, z in zip(decided, Q))),
                 "fabmap2_dense_ms": median_ms(f2.compare, Q),
                 "fabmap1_ms": median_ms(f1.compare, Q) if f1.n_places == n else None,
                 "fabmap1_bytes_per_place": 8 * V if f1.n_places == n else None,
             }
+            size_rows.append(row)
+            print(f"V={V:6d} n={n:8d} built", flush=True)
+        timed = interleaved_rounds(cases, args.repeats)
+        for row, (topk, exhaustive) in zip(size_rows, timed):
+            row.update({
+                "fabmap2_topk_ms": statistics.median(topk["wall"]),
+                "fabmap2_exhaustive_ms": statistics.median(exhaustive["wall"]),
+                "fabmap2_topk_cpu_ms": statistics.median(topk["cpu"]),
+                "fabmap2_exhaustive_cpu_ms": statistics.median(exhaustive["cpu"]),
+                "fabmap2_topk_ms_rounds": topk["wall"],
+                "fabmap2_topk_cpu_ms_rounds": topk["cpu"],
+            })
+            row["topk_over_exhaustive"] = row["fabmap2_topk_ms"] / row["fabmap2_exhaustive_ms"]
             rows.append(row)
             f1r = f"{row['fabmap1_ms']:9.3f}" if row["fabmap1_ms"] is not None else "        -"
-            print(f"V={V:6d} n={n:8d}  fabmap2 pruned top-k {row['fabmap2_topk_ms']:8.3f} ms  "
+            print(f"V={V:6d} n={row['n_places']:8d}  fabmap2 pruned top-k "
+                  f"{row['fabmap2_topk_ms']:8.3f} ms (cpu {row['fabmap2_topk_cpu_ms']:8.3f})  "
                   f"exhaustive {row['fabmap2_exhaustive_ms']:8.3f} ms  "
                   f"dense {row['fabmap2_dense_ms']:8.3f} ms  fabmap1 {f1r} ms  "
                   f"visited {row['postings_visited_per_query']:10.0f}  "
                   f"postings {row['postings_bytes_per_place']:6.1f} B/place  "
                   f"top1 {row['top1_is_source_place']:.2f}", flush=True)
-        del f1, f2
-    by_n = {r["n_places"]: r["fabmap2_topk_ms"] for r in rows if r["V"] == 1000}
-    scaling = {f"{b}_over_{a}": by_n[b] / by_n[a] for a in by_n for b in by_n if b > a}
+        if V == 1000:  # ratios across sizes, round by round (each round interleaved)
+            for a_, (ta, _) in zip(sizes, timed):
+                for b_, (tb, _) in zip(sizes, timed):
+                    if b_ > a_:
+                        key = f"{b_}_over_{a_}"
+                        scaling[key] = statistics.median(tb["wall"]) / statistics.median(ta["wall"])
+                        scaling_rounds[key] = {
+                            kind: spread([y / x for x, y in zip(ta[kind], tb[kind])])
+                            for kind in ("wall", "cpu")}
+        del f1, f2, own, cases
     if scaling:
-        print("pruned top-k time ratios (V=1000): "
-              + ", ".join(f"{k} = {v:.1f}" for k, v in scaling.items()))
+        print("pruned top-k time ratios (V=1000), median [min, max] over the rounds: "
+              + ", ".join(f"{k} = wall {v['wall']['median']:.1f} [{v['wall']['min']:.1f}, "
+                          f"{v['wall']['max']:.1f}], cpu {v['cpu']['median']:.1f} "
+                          f"[{v['cpu']['min']:.1f}, {v['cpu']['max']:.1f}]"
+                          for k, v in scaling_rounds.items()))
     real = real_word_statistics() if not args.places else None
     if real:
         print(f"real words (shipped bow bundle, {real['n_words']} words, {real['n_images']} images): "
@@ -204,6 +277,7 @@ def main():
                 "cpus": os.cpu_count()}
         atomic_write_text(args.json, json.dumps({"meta": meta, "rows": rows,
                                                  "topk_scaling": scaling,
+                                                 "topk_scaling_rounds": scaling_rounds,
                                                  "real_word_statistics": real}, indent=1))
 
 

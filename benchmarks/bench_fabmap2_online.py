@@ -11,15 +11,27 @@ openFABMAP. Every path gives the same numbers; what is timed per frame:
   then ``add(z)``, through the validating public methods;
 - ``sequence``: :func:`fabplace.batch.compare_sequence` (its own per-frame compare / add times);
 - ``localize``: ``localize(z, add=True)`` (posterior and add in one call);
-- ``map_calls``: the map calls the detector makes per frame, ``compare_trusted(z)`` +
-  ``add_trusted(z)`` (``compare`` + ``add`` where a map has no trusted path);
+- ``map_calls``: the map calls the detector makes per frame: ``match_trusted(z)`` (FabMap2's
+  fused compare + posterior step) + ``add_trusted(z)``; ``compare_trusted(z)`` +
+  ``add_trusted(z)`` where a map has no fused step (``compare`` + ``add`` without a trusted
+  path);
 - ``detector``: ``LoopClosureDetector(window=0).process(z)`` end to end; its per-frame overhead
   around the map (``detector_overhead``) is its time minus ``map_calls`` (posterior, decision,
   queue); ``detector_minus_sequence`` is its time minus the ``sequence`` path's;
 - ``kernel``: the numba kernels alone on the same inputs and the same map states
   (FabMap2: the query terms and posting accumulation over the places' index and, for the
   sampled new place, the training index; FabMap: the likelihood kernel over places and
-  samples). ``overhead = per-frame time - kernel``.
+  samples). ``overhead = per-frame time - kernel``. This is the fixed yardstick of the
+  figures before and after the fused step (issue 12: the per-frame time over it);
+- ``step_kernel`` (FabMap2): the fused step's scoring kernel alone (``_online_scores``: one
+  call for the places and the training samples, its arguments built outside the timing),
+  the compute part of ``match_trusted``; ``step_overhead = sequence - step_kernel`` is what
+  the step adds around it (numpy's exp / log for the normaliser and the posterior, the add,
+  Python).
+
+``sequence`` and ``map_calls`` run FabMap2's fused step ``match_trusted`` (with
+``add=True`` in ``compare_sequence``: the frame is added in the same kernel call, so
+``sequence_add`` is ~0 and ``sequence_compare`` holds both); ``localize`` runs it too.
 
 Figures are per-frame means over the run (what ``timings.csv`` gives), median over
 ``--repeats`` interleaved runs (``*_min_ms``: the fastest run); ``*_cpu_ms_per_frame`` are the
@@ -110,10 +122,14 @@ def run_map(fm, Z):
     n = Z.shape[0]
     t = np.empty(n)
     trusted = hasattr(fm, "compare_trusted")
+    fused = getattr(fm, "match_trusted", None)
     for i in range(n):
         z = Z[i]
         t0 = time.perf_counter()
-        if trusted:
+        if fused is not None:
+            fused(z)
+            fm.add_trusted(z, frame_id=i)
+        elif trusted:
             fm.compare_trusted(z)
             fm.add_trusted(z, frame_id=i)
         else:
@@ -178,6 +194,33 @@ def run_kernel(fm, Z):
     return t
 
 
+def run_step_kernel(fm, Z):
+    """FabMap2: the fused step's scoring kernel per frame (map grown untimed)."""
+    import fabplace.fabmap2 as fm2
+    from fabplace._kernels.inverted import _online_scores_jit
+
+    n = Z.shape[0]
+    t = np.empty(n)
+    ix, tix = fm._index, fm._train_index
+    sampled = fm.new_place == "sampled"
+    for i in range(n):
+        z = np.ascontiguousarray(Z[i])
+        row = np.empty(ix.n + 1)
+        if sampled and fm._tbuf.shape[0] < 2 * tix.n:
+            fm._tbuf, fm._ubuf = np.empty(2 * tix.n), np.empty(tix.n)
+        src = tix if sampled else ix
+        args = (z, ix._words, ix.kparent, ix.child_indptr, ix.child_indices, ix.d2, ix.d3,
+                ix.d4, ix._qs, ix._ws, ix.start, ix.count, ix.pool, ix.defaults, ix.acc, ix.n,
+                fm2._DENSE_MIN_PLACES, fm._Lmf_rel, 2 if sampled else 1, row, src.start,
+                src.count, src.pool, src.defaults, src.acc, src.mark, src.touched,
+                tix.n if sampled else 0, fm._tbuf, fm._ubuf)
+        t0 = time.perf_counter()
+        _online_scores_jit(*args)
+        t[i] = time.perf_counter() - t0
+        fm.add_trusted(Z[i], frame_id=i)
+    return t
+
+
 def measure(cls, tree, Z, X, new_place, repeats):
     """Per-frame mean ms of every path, median over repeats.
 
@@ -208,6 +251,8 @@ def measure(cls, tree, Z, X, new_place, repeats):
         "map_calls": lambda: {"map_calls": run_map(fresh(), Z)},
         "kernel": lambda: {"kernel": run_kernel(fresh(), Z)},
     }
+    if cls is FabMap2:
+        paths["step_kernel"] = lambda: {"step_kernel": run_step_kernel(fresh(), Z)}
     wall: dict = {}
     cpu: dict = {}
     for _ in range(repeats):
@@ -227,6 +272,11 @@ def measure(cls, tree, Z, X, new_place, repeats):
     res["sequence_overhead_ms"] = res["sequence_ms"] - res["kernel_ms"]
     res["public_overhead_ms"] = res["public_ms"] - res["kernel_ms"]
     res["sequence_over_kernel"] = res["sequence_ms"] / res["kernel_ms"]
+    res["detector_over_kernel"] = res["detector_ms"] / res["kernel_ms"]
+    if "step_kernel_ms" in res:
+        res["step_overhead_ms"] = res["sequence_ms"] - res["step_kernel_ms"]
+        res["detector_minus_step_kernel_ms"] = res["detector_ms"] - res["step_kernel_ms"]
+    res["map_calls_over_kernel"] = res["map_calls_ms"] / res["kernel_ms"]
     # wall figures move with the machine's load (2 cores shared by several agents); the
     # process CPU time of whole runs moves less
     for k in ("sequence", "map_calls", "detector"):
@@ -263,6 +313,8 @@ def main():
             run_detector(new_map(cls, tree, X[:20], npl), Z[:20])
             run_localize(new_map(cls, tree, X[:20], npl), Z[:20])
             run_map(new_map(cls, tree, X[:20], npl), Z[:20])
+            if cls is FabMap2:
+                run_step_kernel(new_map(cls, tree, X[:20], npl), Z[:20])
     rows = []
     cases = [(FabMap2, "sampled"), (FabMap2, "mean_field")]
     if not args.quick:
@@ -277,8 +329,10 @@ def main():
               f"{r['kernel_ms']:.4f}, overhead {r['sequence_overhead_ms']:.4f}), public "
               f"{r['public_ms']:.4f}, localize {r['localize_ms']:.4f}, detector "
               f"{r['detector_ms']:.4f} (map calls {r['map_calls_ms']:.4f}, overhead "
-              f"{r['detector_overhead_ms']:.4f}); sequence / kernel "
-              f"{r['sequence_over_kernel']:.1f}; fastest repeat: sequence "
+              f"{r['detector_overhead_ms']:.4f}); step kernel "
+              f"{r.get('step_kernel_ms', float('nan')):.4f}; sequence / kernel "
+              f"{r['sequence_over_kernel']:.2f}, detector / kernel "
+              f"{r['detector_over_kernel']:.2f}; fastest repeat: sequence "
               f"{r['sequence_min_ms']:.4f}, kernel {r['kernel_min_ms']:.4f}; "
               f"/ openFABMAP {r['sequence_vs_openfabmap']:.2f}", flush=True)
     meta = {"python": platform.python_version(), "machine": platform.machine(),

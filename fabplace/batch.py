@@ -97,7 +97,9 @@ class BatchResult:
     compare_seconds : ndarray of float64, shape (n_query,)
         Wall time of each query's comparison (likelihoods + posterior).
     add_seconds : ndarray of float64, shape (n_query,)
-        Wall time of adding the query to the map afterwards (0 for :func:`compare_to_map`).
+        Wall time of adding the query to the map afterwards (0 for :func:`compare_to_map`,
+        and where the map adds it in its compare step: FabMap2 in :func:`compare_sequence`
+        with ``window=0``, whose ``compare_seconds`` then hold both).
     n_places : ndarray of int64, shape (n_query,)
         Places in the map when the query was compared.
     """
@@ -144,20 +146,32 @@ def compare_sequence(fabmap, Z, *, window: int = 0, progress: bool = False) -> B
     t_cmp = np.zeros(n)
     t_add = np.zeros(n)
     n_places = np.zeros(n, dtype=np.int64)
+    # a map with a fused compare + posterior step (FabMap2.match_trusted) writes straight
+    # into the output rows (the unsmoothed log posterior into a scratch row) and, with no
+    # window, adds row i in the same call (not the last row: the map ends as below)
+    match = getattr(fabmap, "match_trusted", None)
+    fused_add = match is not None and window == 0
+    lpost = np.empty(n + 1)
     for i in progress_bar(range(n), enabled=progress, desc="comparing"):
         # rows older than the window join the map before query i is compared
         j = i - 1 - window
         t0 = time.perf_counter()
         # Z was checked once above: the per-frame calls skip the map's input checks
-        if j >= 0:
+        if j >= 0 and not fused_add:
             fabmap.add_trusted(Z[j], frame_id=j)
         t1 = time.perf_counter()
-        row = fabmap.compare_trusted(Z[i])
-        p = posterior(row, smoothing=fabmap.smoothing)
-        t2 = time.perf_counter()
-        k = row.size
-        ll[i, :k] = row
-        post[i, :k] = p
+        k = fabmap.n_places + 1
+        if match is not None:
+            match(Z[i], out=(ll[i, :k], lpost[:k], post[i, :k]), add=fused_add and i < n - 1,
+                  frame_id=i)
+            t2 = time.perf_counter()
+        else:
+            row = fabmap.compare_trusted(Z[i])
+            p = posterior(row, smoothing=fabmap.smoothing)
+            t2 = time.perf_counter()
+            k = row.size
+            ll[i, :k] = row
+            post[i, :k] = p
         t_cmp[i] = t2 - t1
         t_add[i] = t1 - t0
         n_places[i] = k - 1

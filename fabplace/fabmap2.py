@@ -24,15 +24,22 @@ from scipy.special import logsumexp
 
 from ._kernels.inverted import (
     _accumulate_jit,
-    _append_place_jit,
     _clear_marks_jit,
     _dense_scores_jit,
     _gather_terms_jit,
     _gather_untouched_shifted_jit,
     _observed_words_jit,
+    _online_append_jit,
+    _online_scores_append_jit,
+    _online_scores_jit,
+    _pair_sums_jit,
+    _pairwise_sum_jit,
+    _posterior_shift_jit,
     _query_dense_jit,
     _query_gather_jit,
     _query_terms_jit,
+    _smooth_into_jit,
+    _subtract_into_jit,
     _top_k_lse_jit,
     _top_untouched_jit,
 )
@@ -41,8 +48,10 @@ from ._kernels.topk import (
     FS_EX_SUM,
     FS_THETA,
     FS_TOL,
+    FS_TOL_BOUND,
     N_FSTATS,
     N_STATS,
+    ST_BITS_PROBED,
     ST_CANDIDATES,
     ST_POSTINGS_TOTAL,
     ST_POSTINGS_VISITED,
@@ -54,12 +63,20 @@ from ._kernels.topk import (
     ST_WINDOWS_SKIPPED,
     _block_maxima_jit,
     _insert_sorted_jit,
+    _pruned_mass_jit,
     _pruned_top_k_jit,
+    _set_bits_jit,
 )
 from .exceptions import FormatError
 from .io import float_array
-from .place_map import PlaceMap, csr_arrays, saved_sample_indices, updated_models
-from .posterior import logsumexp_rows
+from .place_map import (
+    PlaceMap,
+    csr_arrays,
+    place_match,
+    saved_sample_indices,
+    updated_models,
+)
+from .posterior import PlaceMatch, logsumexp_rows
 
 logger = logging.getLogger(__name__)
 
@@ -78,10 +95,11 @@ _BLOCK = 64
 # another order than the exact scores (errors ~1e-15 relative; this leaves a wide margin).
 _PRUNE_TOL = 1e-9
 _METHODS = ("exact", "pruned")
-# The pruned top-k works on windows of this many place ids: its accumulator (8 bytes a
-# place, 256 KiB) and candidate list stay in the L2 cache, however scattered a rare word's
-# postings are (benchmarks/results/fabmap2_topk.json; 4096 to 65536 were tried).
-_WINDOW = 32768
+# The pruned top-k works on windows of this many place ids: its accumulator (float32, 4
+# bytes a place, 512 KiB) and candidate list stay in the L2 cache, however scattered a rare
+# word's postings are (16384 to 262144 measured within noise of each other at 1M places,
+# benchmarks/results/fabmap2_topk.json).
+_WINDOW = 131072
 # The first window is _WINDOW / _FIRST_WINDOW_DIV places (the sizes double from there): the
 # threshold is still low in the first windows, and many of their places are candidates.
 _FIRST_WINDOW_DIV = 32
@@ -92,9 +110,25 @@ _SEED = 32
 # cache misses, ~1 us) and visiting one posting of a window's segment (a write into the
 # cached accumulator, ~1 ns); 300 and 1000 measured alike at 1M places, 1000 better below.
 _EXACT_COST = 1000.0
+# Lists holding at least n_places / _BITMAP_DIV places also get a membership bitmap (n / 8
+# bytes, no more than their postings' 4 bytes each), kept for the pruned top-k: tightening
+# a window's few candidates with such a list reads one bit each instead of its segment.
+_BITMAP_DIV = 32
+# What reading one such bit costs, in postings visited (at worst a cache miss, in the
+# window's slice of the bitmap).
+_PROBE_COST = 4.0
+# What a candidate of a window's scan costs besides its probes, in postings visited: the
+# cost model that sets each window's split between essential and probed lists (0, 32, 100
+# and 300 measured within 10 % of each other at 1M places; probe costs 4 and 8 alike).
+_CAND_COST = 32.0
+# When more than 1 / _NEG_DIV of a window's places are still candidates after the positive
+# lists (queries of many words: V = 10000), the negative lists tighten their bounds too
+# (5-9x fewer places scored exactly there); with few candidates that does not pay.
+_NEG_DIV = 16
 
 FORMAT_VERSION = 1
 _KIND = "fabmap2_map"
+_INT32_MAX = int(np.iinfo(np.int32).max)  # place ids are int32 postings
 
 
 def _lse(x):
@@ -185,13 +219,27 @@ class _InvertedIndex:
         self._tpos = np.full(V, -1, dtype=np.int64)
         self._tbuf = np.empty(2 * V + 1, dtype=np.int64)
         self._exbuf = np.empty(0, dtype=np.float64)
+        self._exids = np.empty(0, dtype=np.int64)
+        self._hist = np.empty(256, dtype=np.int64)
         self._cur = np.empty(2 * V + 1, dtype=np.int64)
         # the pruned top-k's window size and seed budget (None: _SEED); attributes so that
         # tests can force small windows and either seeding regime
         self.prune_window = _WINDOW
         self.prune_seed = None
-        self._accw = np.zeros(0, dtype=np.float64)  # window scratch, sized at the first query
+        self._accw = np.zeros(0, dtype=np.float32)  # window scratch, sized at the first query
         self._candw = np.empty(0, dtype=np.int32)
+        # membership bitmaps of the common lists (_BITMAP_DIV), built from the postings when
+        # a pruned query first needs them and brought up to date at each one: row
+        # _bm_slot[q] (-1: none) holds the first _bm_synced[q] postings of list q; reset
+        # when update ORs words into existing places (ext_used moves: postings were
+        # inserted, not appended)
+        self._bm = np.zeros((0, 0), dtype=np.uint64)
+        self._bm_rows = 0
+        self._bm_slot = np.full(V, -1, dtype=np.int64)
+        self._bm_synced = np.zeros(V, dtype=np.int64)
+        self._bm_ext = 0
+        self.prune_bitmaps = True  # tests and benchmarks can turn the bitmaps off
+        self._no_bitmaps = np.full(V, -1, dtype=np.int64)
         # one-byte upper bounds of the defaults for the pruned top-k's candidate scan:
         # default_i <= dq_lo + dcode[i] * dq_step; the scale is set at each rebuild (255: no
         # bound, e.g. before the first one)
@@ -325,17 +373,28 @@ class _InvertedIndex:
         kernel call: full segments move inside the pool's spare capacity, and the pool, the
         forward index and the per-place arrays grow by doubling.
         """
+        i = self._reserve_one()
+        self._appended(i, *_online_append_jit(
+            zrow, i, self.start, self.cap, self.count, self.pool, self.pool_used, self.d1,
+            self.fwd_indices, self.fwd_indptr, self.defaults, self.dcode, self.dq_lo,
+            self.dq_step, self.blockmax, _BLOCK, self.valid, self.in_recent,
+            self.default_absmax, -np.inf if self.s_all is None else self.s_all,
+            self.s_all is not None))
+        return i
+
+    def _reserve_one(self):
+        """Room for one more place (per-place arrays, forward index for V words); its id."""
         i = self.n
         if i + 1 > self.defaults.shape[0]:
             self._reserve_places(1)
         if i + 2 > self.fwd_indptr.shape[0]:
             self.fwd_indptr = _grown(self.fwd_indptr, i + 2)
-        used = int(self.fwd_indptr[i])
-        if used + self.V > self.fwd_indices.shape[0]:
-            self.fwd_indices = _grown(self.fwd_indices, used + self.V)
-        ok, dflt, pool_used, abandoned, nw = _append_place_jit(
-            zrow, i, self.start, self.cap, self.count, self.pool, self.pool_used, self.d1,
-            self.fwd_indices, used)
+        if int(self.fwd_indptr[i]) + self.V > self.fwd_indices.shape[0]:
+            self.fwd_indices = _grown(self.fwd_indices, int(self.fwd_indptr[i]) + self.V)
+        return i
+
+    def _appended(self, i, ok, pool_used, abandoned, nw, absmax, s_all):
+        """The Python side of adding place i after ``_online_append`` ran (its results)."""
         if ok:
             self.pool_used = pool_used
             if abandoned:
@@ -343,24 +402,16 @@ class _InvertedIndex:
                 if self.waste > self.pool_used // 2:
                     self._compact()
         else:  # the pool is full: the general path grows it (rare: its capacity doubles)
+            used = int(self.fwd_indptr[i])
             words = self.fwd_indices[used: used + nw].astype(np.int64)
             self._append_postings(words, np.full(nw, i, dtype=np.int32))
-        self.defaults[i] = dflt
-        self.dcode[i] = _default_code(dflt, self.dq_lo, self.dq_step)
-        if dflt > self.blockmax[i // _BLOCK]:
-            self.blockmax[i // _BLOCK] = dflt
-        if abs(dflt) > self.default_absmax:
-            self.default_absmax = abs(dflt)
-        self.fwd_indptr[i + 1] = used + nw
+        self.default_absmax = absmax
         self.n = i + 1
         if self.s_all is not None:
-            self.s_all = float(np.logaddexp(self.s_all, dflt))
-        self.valid[i] = 0
-        self.in_recent[i] = 1
+            self.s_all = s_all
         self.recent.append(i)
         if len(self.recent) > 1024 and len(self.recent) > self.n // 32:
             self._maybe_rebuild()
-        return i
 
     def update(self, i, zrow):
         """OR the words of ``zrow`` into place i."""
@@ -463,8 +514,34 @@ class _InvertedIndex:
 
     def _set_window_scratch(self, window):
         """Scratch of the pruned top-k for windows of ``window`` place ids (all zero)."""
-        self._accw = np.zeros(window, dtype=np.float64)
+        self._accw = np.zeros(window, dtype=np.float32)
         self._candw = np.empty(window, dtype=np.int32)
+
+    def _sync_bitmaps(self, qs, ws, m):
+        """Membership bitmaps (up to date) for the query's lists that can raise a score
+        (``ws > 0``: the others are never read) and hold >= n / _BITMAP_DIV places."""
+        n = self.n
+        if self.ext_used != self._bm_ext:  # postings were inserted mid-list: start again
+            self._bm[: self._bm_rows] = 0
+            self._bm_synced[:] = 0
+            self._bm_ext = self.ext_used
+        words = n >> 6
+        if self._bm.shape[1] <= words:  # room for bit n - 1 (and more: doubling)
+            grown = np.zeros((self._bm.shape[0], max(words + 1, 2 * self._bm.shape[1])),
+                             dtype=np.uint64)
+            grown[:, : self._bm.shape[1]] = self._bm
+            self._bm = grown
+        while True:
+            rows = _set_bits_jit(qs, ws, m, self.start, self.count, self.pool, n, _BITMAP_DIV,
+                                 self._bm_slot, self._bm_synced, self._bm, self._bm_rows)
+            if rows >= 0:
+                self._bm_rows = rows
+                return
+            self._bm_rows = -rows - 1  # out of rows: double them and go on
+            grown = np.zeros((max(self._bm_rows + 1, 2 * self._bm.shape[0]),
+                              self._bm.shape[1]), dtype=np.uint64)
+            grown[: self._bm_rows] = self._bm[: self._bm_rows]
+            self._bm = grown
 
     def pruned(self, zrow, k):
         """Exact top-k of one query (uint8 (V,), C-contiguous) by MaxScore pruning.
@@ -477,10 +554,13 @@ class _InvertedIndex:
         ids : ndarray of int64, shape (min(k, n),)
         scores : ndarray of float64, same shape
         stats : dict
-            Counters of the kernel (places scored, seeded and pruned, windows, postings
-            visited and skipped).
+            Counters of the kernel (places scored, seeded and pruned, windows, bits
+            probed, postings visited and skipped).
         log_sum : tuple of float
             (lower, upper) bound of logsumexp of every place's score (no new place).
+        pruned : tuple
+            (n, scored ids, theta, tolerance) of this pass, for
+            :meth:`pruned_upper_bound`.
         """
         with self.lock:
             n = self.n
@@ -493,18 +573,25 @@ class _InvertedIndex:
                 empty = {"places_scored": 0, "places_seeded": 0, "places_pruned": n,
                          "windows": 0, "windows_skipped": 0, "windows_dense": 0,
                          "candidates": 0, "segments_visited": 0, "lists": int(m),
-                         "postings_visited": 0,
+                         "bits_probed": 0, "postings_visited": 0,
                          "postings_skipped": int(self.count[qs[:m]].sum())}
                 lse = self.log_sum_defaults() if n == 0 else None
                 return (np.empty(0, np.int64), np.empty(0), empty,
-                        (-np.inf, -np.inf) if lse is not None else (-np.inf, np.inf))
-            if self._exbuf.shape[0] < n:
+                        (-np.inf, -np.inf) if lse is not None else (-np.inf, np.inf),
+                        (n, np.empty(0, np.int64), np.inf, 0.0))
+            if self._exbuf.shape[0] < n or self._exids.shape[0] < n:
                 self._exbuf = np.empty(max(n, 2 * self._exbuf.shape[0]), dtype=np.float64)
+                self._exids = np.empty(self._exbuf.shape[0], dtype=np.int64)
             window = max(1, int(self.prune_window))
             need = min(window, n)  # no window is larger than the map
             if self._accw.shape[0] < need:
                 self._set_window_scratch(min(window, max(need, 2 * self._accw.shape[0])))
             seed = _SEED if self.prune_seed is None else self.prune_seed
+            if self.prune_bitmaps:
+                self._sync_bitmaps(qs, ws, m)
+                bm_slot = self._bm_slot
+            else:
+                bm_slot = self._no_bitmaps
             top_ids = np.empty(k, dtype=np.int64)
             top_scores = np.empty(k, dtype=np.float64)
             st = np.empty(N_STATS, dtype=np.int64)
@@ -517,8 +604,9 @@ class _InvertedIndex:
                               self.dq_lo, self.dq_step, window,
                               max(1, window // _FIRST_WINDOW_DIV), int(seed), self._tpos,
                               self._tbuf, self.mark, self._accw, self._candw, self._cur,
-                              self._exbuf, k, _DENSE_MIN_PLACES, _PRUNE_TOL,
-                              self.default_absmax, _EXACT_COST, top_ids, top_scores, st, fs)
+                              self._exbuf, self._exids, k, _DENSE_MIN_PLACES, _PRUNE_TOL,
+                              self.default_absmax, _EXACT_COST, bm_slot, self._bm,
+                              _PROBE_COST, _CAND_COST, _NEG_DIV, top_ids, top_scores, st, fs)
         n_scored = int(st[ST_SCORED])
         visited = int(st[ST_POSTINGS_VISITED])
         stats = {"places_scored": n_scored, "places_seeded": int(st[ST_SEEDED]),
@@ -527,7 +615,7 @@ class _InvertedIndex:
                  "windows_dense": int(st[ST_WINDOWS_DENSE]),
                  "candidates": int(st[ST_CANDIDATES]),
                  "segments_visited": int(st[ST_SEGMENTS_VISITED]), "lists": int(m),
-                 "postings_visited": visited,
+                 "bits_probed": int(st[ST_BITS_PROBED]), "postings_visited": visited,
                  "postings_skipped": int(st[ST_POSTINGS_TOTAL]) - visited}
         # normaliser: the exact scores from below; every pruned place scores below the final
         # theta (its bound was below the theta of its time), so at most n_pruned * exp(theta)
@@ -537,7 +625,39 @@ class _InvertedIndex:
         if n > n_scored:
             upper = float(np.logaddexp(exact, math.log(n - n_scored) + fs[FS_THETA]
                                        + fs[FS_TOL]))
-        return top_ids, top_scores, stats, (float(exact), float(upper))
+        pruned = (n, self._exids[:n_scored].copy(), float(fs[FS_THETA] + fs[FS_TOL]),
+                  float(fs[FS_TOL_BOUND]))
+        return top_ids, top_scores, stats, (float(exact), float(upper)), pruned
+
+    def pruned_upper_bound(self, zrow, pruned):
+        """A tighter upper bound of logsumexp of the scores of the places a ``pruned`` pass
+        skipped (its last return value), from every positive posting of the query: each
+        skipped place counts at ``min(theta, default + its positive increments)``, rounded
+        up to 1/8 (:func:`fabplace._kernels.topk._pruned_mass`). O(n + positive postings),
+        no exact scoring; -inf when nothing was skipped. The map must not have changed since
+        that pass (places added since are left out, as they were not pruned).
+        """
+        n0, scored, theta, tol = pruned
+        if scored.size >= n0:
+            return -np.inf
+        with self.lock:
+            qs, ws = self._qs, self._ws
+            words = self._words[: _observed_words_jit(zrow, self._words)]
+            m = _query_terms_jit(words, zrow, self.kparent, self.child_indptr,
+                                 self.child_indices, self.d2, self.d3, self.d4, qs, ws)
+            window = max(1, int(self.prune_window))
+            if self._accw.shape[0] < min(window, n0):
+                self._set_window_scratch(min(window, n0))
+            self.mark[scored] = 1
+            try:
+                _pruned_mass_jit(qs, ws, m, self.start, self.count, self.pool, self.defaults,
+                                 n0, self.mark, self._accw, min(window, self._accw.shape[0]),
+                                 theta, tol, self._hist)
+            finally:
+                self.mark[scored] = 0
+            hist = self._hist.astype(np.float64)
+        levels = np.flatnonzero(hist)
+        return float(theta + logsumexp(-levels / 8.0, b=hist[levels]))
 
     def _top_k(self, ids, scores, k):
         k = min(k, self.n)
@@ -675,7 +795,8 @@ class PrunedSearch:
     log_normaliser : tuple of float
         (lower, upper) bound of logsumexp over the new place and all places (equal when
         ``fell_back``). The lower bound omits the pruned places; the upper one counts each
-        pruned place at its score's upper bound.
+        pruned place at the final k-th best score (or, when ``stats["refined"]``, at the
+        lower of that and its positive-lists bound).
     posterior : tuple of float
         (lower, upper) bound of the top place's unsmoothed posterior under a uniform prior,
         ``exp(scores[0] - log_normaliser)``; (0, 0) for an empty map.
@@ -690,8 +811,10 @@ class PrunedSearch:
         ``windows`` (of place ids), ``windows_skipped`` (whole) and ``windows_dense`` (all
         lists visited: a default alone could reach the threshold), ``candidates`` (bounds
         that reached the threshold), ``segments_visited`` ((list, window) pieces
-        accumulated), ``lists`` (the query's), ``postings_visited`` and
-        ``postings_skipped``; and ``fell_back``.
+        accumulated), ``lists`` (the query's), ``bits_probed`` ((candidate, list)
+        membership bits read in the common lists' bitmaps instead of their postings),
+        ``postings_visited`` and ``postings_skipped``; ``refined`` (the tighter normaliser
+        bound was computed) and ``fell_back``.
     """
 
     places: np.ndarray
@@ -754,11 +877,13 @@ class FabMap2(PlaceMap):
     pool), the sampled training rows (CSR) if any, and the exact place defaults and normaliser
     state, so loaded scores are bit-identical even after :meth:`update_place`.
 
-    The online loop (compare one frame, then add it) runs on :meth:`compare_trusted` and
-    :meth:`add_trusted` (``compare`` / ``add`` of one row take them too after their check): a
-    few fused kernel calls per frame, no per-frame validation, and amortised index growth
-    (full posting segments move within the pool's spare capacity; the pool and the per-place
-    arrays double), with the same bits as the array code (``tests/test_fabmap2_fast_path.py``;
+    The online loop (compare one frame, then add it) runs on :meth:`match_trusted` (scores,
+    new place and posterior in one scoring kernel call, ``add=True`` appending the frame in
+    the same call) and :meth:`add_trusted` (``compare`` / ``add`` / ``localize`` of one row
+    take them too after their check): no per-frame validation, no per-frame scratch
+    allocation, and amortised index growth (full posting segments move within the pool's
+    spare capacity; the pool and the per-place arrays double), with the same bits as the
+    array code (``tests/test_fabmap2_fast_path.py``, ``tests/test_fabmap2_online_step.py``;
     figures in ``benchmarks/results/fabmap2_online.json``).
     """
 
@@ -803,6 +928,13 @@ class FabMap2(PlaceMap):
         self._index = self._new_index()
         self._train_index = None
         self.last_query_stats_ = {"postings_visited": 0, "places_touched": 0}
+        # scratch of match_trusted: exp buffer over the hypotheses, the training samples'
+        # gathered defaults / scores and untouched defaults, two sums, log(n_samples)
+        self._ebuf = np.empty(0, dtype=np.float64)
+        self._tbuf = np.empty(0, dtype=np.float64)
+        self._ubuf = np.empty(0, dtype=np.float64)
+        self._sums2 = np.empty(2, dtype=np.float64)
+        self._log_n_train = (None, 0.0)
 
     def _new_index(self):
         d = self._deltas
@@ -944,12 +1076,172 @@ class FabMap2(PlaceMap):
         int
             The new place's index; the map is as after ``add(z, frame_ids=[frame_id])``.
         """
-        if self._index.n + 1 > np.iinfo(np.int32).max:
+        if self._index.n + 1 > _INT32_MAX:
             raise ValueError("FabMap2 holds at most 2**31 - 1 places (int32 postings)")
         i = self._index.add_one(z)
         self._frames.append([self._n_frames if frame_id is None else int(frame_id)])
         self._n_frames += 1
         return i
+
+    def match_trusted(self, z, out=None, *, add=False, frame_id=None):
+        """:meth:`compare_trusted` and its posterior (uniform prior) in a few kernel calls.
+
+        The online loop's step (:func:`fabplace.batch.compare_sequence`,
+        :meth:`fabplace.loop_closure.LoopClosureDetector.process`): the places and the new
+        place are scored in one pass over the query's words (the places' index and, for the
+        sampled new place, the training index), then normalised into preallocated buffers.
+        Only the exponentials and logarithms run in numpy (numba's libm gives other bits).
+
+        Parameters
+        ----------
+        z : ndarray of uint8, shape (V,), C-contiguous
+            A row of what :meth:`check_observations` returned (not checked again).
+        out : tuple of 3 ndarrays of float64, each C-contiguous of shape (1 + n_places,), optional
+            Where to write the three results (fresh arrays when None).
+        add : bool, default=False
+            Then add ``z`` as a new place, in the same kernel call: the map is as after
+            ``add_trusted(z, frame_id)`` (the results are those before the add).
+        frame_id : int, optional
+            Frame id of the added place (default: the running count of observations added).
+
+        Returns
+        -------
+        log_likelihood : ndarray of float64, shape (1 + n_places,)
+            Equal bit for bit to ``compare_trusted(z)``.
+        log_posterior, posterior : ndarray of float64, same shape
+            Equal bit for bit to ``place_match(log_likelihood, None,
+            smoothing=self.smoothing)``'s ``log_posterior`` and ``posterior``
+            (:func:`fabplace.posterior.log_posterior`, :func:`fabplace.posterior.posterior`).
+
+        Raises
+        ------
+        ValueError
+            No hypothesis (an empty map with ``new_place=None``), as ``place_match``.
+        NotFittedError
+            ``new_place="sampled"`` without training observations.
+        """
+        ix = self._index
+        npl = self.new_place
+        if (npl is None and ix.n == 0) or (npl == "sampled" and self._train_index is None):
+            row = self.compare_trusted(z)  # raises the not-fitted error
+            match = place_match(row, None, smoothing=self.smoothing)  # raises: no hypothesis
+            if add:
+                self.add_trusted(z, frame_id)
+            return row, match.log_posterior, match.posterior
+        if add and ix.n + 1 > _INT32_MAX:
+            raise ValueError("FabMap2 holds at most 2**31 - 1 places (int32 postings)")
+        tix = self._train_index
+        sampled = npl == "sampled" and tix.n < _DENSE_MIN_PLACES
+        with ix.lock:
+            n1 = ix.n + 1
+            if out is None:
+                row, lpost, post = np.empty(n1), np.empty(n1), np.empty(n1)
+            else:
+                row, lpost, post = out
+                if row.shape != (n1,) or lpost.shape != (n1,) or post.shape != (n1,):
+                    raise ValueError(f"out must be 3 arrays of shape ({n1},) = 1 + n_places, "
+                                     f"got {[np.shape(a) for a in out]}")
+            if add:
+                ix._reserve_one()  # before the arrays are handed to the kernel
+            head = (z, ix._words, ix.kparent, ix.child_indptr, ix.child_indices, ix.d2, ix.d3,
+                    ix.d4, ix._qs, ix._ws, ix.start, ix.count, ix.pool, ix.defaults, ix.acc,
+                    n1 - 1, _DENSE_MIN_PLACES, self._Lmf_rel)
+            if sampled:
+                # scored in the same call as the places; its scratch serialised by its lock
+                tix.lock.acquire()
+                tn = tix.n
+                if self._tbuf.shape[0] < 2 * tn:
+                    self._tbuf = np.empty(2 * tn, dtype=np.float64)
+                    self._ubuf = np.empty(tn, dtype=np.float64)
+                tail = (2, row, tix.start, tix.count, tix.pool, tix.defaults, tix.acc, tix.mark,
+                        tix.touched, tn, self._tbuf, self._ubuf)
+            else:
+                tail = (1 if npl == "mean_field" else 0, row, ix.start, ix.count, ix.pool,
+                        ix.defaults, ix.acc, ix.mark, ix.touched, 0, self._tbuf, self._ubuf)
+            try:
+                if add:
+                    _, gathered, appended = _online_scores_append_jit(
+                        *head, *tail, ix.cap, ix.pool_used, ix.d1, ix.fwd_indices,
+                        ix.fwd_indptr, ix.dcode, ix.dq_lo, ix.dq_step, ix.blockmax, _BLOCK,
+                        ix.valid, ix.in_recent, ix.default_absmax,
+                        -np.inf if ix.s_all is None else ix.s_all, ix.s_all is not None)
+                else:
+                    _, gathered = _online_scores_jit(*head, *tail)
+            finally:
+                if sampled:
+                    tix.lock.release()
+            if npl is None:
+                row[0] = -np.inf
+            elif npl == "sampled" and not sampled:  # a training index past the dense size
+                row[0] = self._new_place_one(z)
+            if add:  # the Python side of add_trusted
+                ix._appended(n1 - 1, *appended)
+                self._frames.append([self._n_frames if frame_id is None else int(frame_id)])
+                self._n_frames += 1
+            # the rest uses this map's scratch: still under the index's lock
+            combine, a, b, log_n = 0, 0.0, 0.0, 0.0
+            if sampled:
+                combine, a, b, log_n = self._sampled_parts(*gathered)
+            ebuf = self._ebuf
+            if ebuf.shape[0] < n1:
+                ebuf = self._ebuf = np.empty(max(n1, 2 * ebuf.shape[0]), dtype=np.float64)
+            # log_posterior: row - max, then logsumexp_rows' steps (maxima out of the sum)
+            _, cnt = _posterior_shift_jit(row, n1, lpost, ebuf, combine, a, b, log_n)
+            e = ebuf[:n1]
+            np.exp(e, out=e)
+            s = _pairwise_sum_jit(ebuf, 0, n1)
+            count = np.float64(cnt)
+            if s != 0:
+                s = s / count
+            lse = np.log1p(s) + _log_count(cnt) + np.float64(0.0)
+            _subtract_into_jit(lpost, n1, lse)
+            # smoothed_posterior: exp, then p * factor + (1 - factor) / n_hyp
+            np.exp(lpost, out=post)
+            factor = float(self.smoothing)
+            _smooth_into_jit(post, n1, factor, (1.0 - factor) / n1)
+        return row, lpost, post
+
+    def localize(self, z, *, add=False, frame_id=None, log_prior=None) -> PlaceMatch:
+        """:meth:`PlaceMap.localize <fabplace.place_map.PlaceMap.localize>`; under a uniform
+        prior (with a new place) through :meth:`match_trusted`, with the same bits."""
+        if log_prior is not None or self.new_place is None:
+            return super().localize(z, add=add, frame_id=frame_id, log_prior=log_prior)
+        row, lpost, post = self.match_trusted(self.check_observation(z)[0], add=add,
+                                              frame_id=frame_id)
+        return PlaceMatch(log_likelihood=row, log_posterior=lpost, posterior=post)
+
+    def _sampled_parts(self, n_t, md, ms, n_u, mu):
+        """The sampled new place's score from the gathered training samples, with the bits
+        of ``_new_place_one`` (``_InvertedIndex.log_normaliser_one`` and ``_lse_shifted``):
+        (combine, a, b, log n_samples) for ``_posterior_shift`` (score = logaddexp(a, b) -
+        log n_samples when combine is 1, b - log n_samples when 2)."""
+        tix = self._train_index
+        tn = tix.n
+        log_n = self._log_n_train
+        if log_n[0] is not tix:
+            log_n = self._log_n_train = (tix, np.log(tn))
+        tb = self._tbuf
+        sums = self._sums2
+        if n_t:
+            e = tb[: 2 * n_t]
+            np.exp(e, out=e)
+            _pair_sums_jit(tb, n_t, sums)
+            np.log(sums, out=sums)
+        s_all = tix.log_sum_defaults()
+        if n_t == tn:
+            untouched = -np.inf
+        elif n_t == 0:
+            untouched = s_all
+        else:
+            r = np.exp(float(md + sums[0]) - s_all)
+            if r <= _CANCEL_RATIO:
+                untouched = s_all + np.log1p(-r)
+            else:  # cancellation-prone: the touched samples dominate the defaults
+                tix.n_fallbacks += 1
+                untouched = _lse_from_shifted(mu, self._ubuf[:n_u])
+        if n_t == 0:
+            return 2, 0.0, float(untouched), log_n[1]
+        return 1, float(ms + sums[1]), float(untouched), log_n[1]
 
     def _mean_field_new_place(self, Z):
         return self._terms(Z, self._Lmf_rel)
@@ -1027,7 +1319,8 @@ class FabMap2(PlaceMap):
             :mod:`fabplace._kernels.topk`) skips the places and posting segments that
             provably cannot enter the top k. Both return the same places and scores
             (``tests/test_fabmap2_topk.py``); pruning pays from about 10k places on
-            (``benchmarks/results/fabmap2_topk.json``).
+            with 1000 Zipf words (``benchmarks/results/fabmap2_topk.json``), later with
+            queries of hundreds of words (10 000 words: 2.8x slower at 10k places).
 
         Returns
         -------
@@ -1039,7 +1332,7 @@ class FabMap2(PlaceMap):
         method = _check_method(method)
         Z = self.check_observation(z)
         if method == "pruned":
-            ids, scores, stats, _ = self._index.pruned(Z[0], k)
+            ids, scores, stats, _, _ = self._index.pruned(Z[0], k)
             self.last_query_stats_ = {"postings_visited": stats["postings_visited"],
                                       "places_touched": stats["places_scored"], **stats}
             return ids, scores
@@ -1057,8 +1350,9 @@ class FabMap2(PlaceMap):
         threshold : float in (0, 1], optional
             Accept the top place when its posterior (unsmoothed, uniform prior, new place
             included, as :meth:`search` defines it) is >= threshold. Decided from the bounds
-            when they allow it, else by the exhaustive :meth:`search` for this query, so the
-            decision is always the exhaustive one.
+            when they allow it; else from tighter bounds (one more pass over the query's
+            positive postings, no exact scoring); else by the exhaustive :meth:`search` for
+            this query. The decision is always the exhaustive one.
 
         Returns
         -------
@@ -1069,7 +1363,10 @@ class FabMap2(PlaceMap):
         A place is pruned only when an upper bound of its score is below the k-th best
         score of its time, so every pruned place scores below the final k-th best score
         ``theta``: the pruned mass is at most ``n_pruned * exp(theta)``, which bounds the
-        normaliser from above; the places scored bound it from below.
+        normaliser from above; the places scored bound it from below. When that does not
+        decide, each pruned place is counted at ``min(theta, default + its positive
+        increments)`` instead (rounded up to 1/8 on the log scale): on 1M-place maps this
+        decides most of the revisits the first bound leaves open.
         """
         if isinstance(k, bool) or not isinstance(k, numbers.Integral) or k < 1:
             raise ValueError(f"k must be an integer >= 1, got {k!r}")
@@ -1079,12 +1376,21 @@ class FabMap2(PlaceMap):
                 raise ValueError(f"threshold must be a number in (0, 1], got {threshold!r}")
             threshold = float(threshold)
         Z = self.check_observation(z)
-        ids, scores, stats, (lo, hi) = self._index.pruned(Z[0], int(k))
+        ix = self._index
+        ids, scores, stats, (ex_lo, ex_hi), pruned = ix.pruned(Z[0], int(k))
         new = float(self._new_place_one(Z[0]))  # the bits of _new_place, without its overhead
-        lo, hi = float(np.logaddexp(lo, new)), float(np.logaddexp(hi, new))
+        lo, hi = float(np.logaddexp(ex_lo, new)), float(np.logaddexp(ex_hi, new))
         post = _posterior_bounds(scores, lo, hi)
         fell_back = False
+        refined = False
         accepted = None
+        if threshold is not None and post[0] < threshold <= post[1]:
+            # the bounds straddle the threshold: first a tighter upper bound of the skipped
+            # places' mass (each at min(theta, its positive-lists bound); O(n + postings))
+            refined = True
+            tight = ix.pruned_upper_bound(Z[0], pruned)
+            hi = min(hi, float(np.logaddexp(np.logaddexp(ex_lo, tight), new)))
+            post = _posterior_bounds(scores, lo, hi)
         if threshold is not None:
             if post[0] >= threshold:
                 accepted = True
@@ -1097,7 +1403,7 @@ class FabMap2(PlaceMap):
                 hi = lo
                 post = ((float(np.exp(scores[0] - lo)),) * 2) if scores.size else (0.0, 0.0)
                 accepted = bool(post[0] >= threshold)
-        stats = {**stats, "fell_back": fell_back}
+        stats = {**stats, "refined": refined, "fell_back": fell_back}
         self.last_query_stats_ = {"postings_visited": stats["postings_visited"],
                                   "places_touched": stats["places_scored"], **stats}
         return PrunedSearch(ids, scores, (lo, hi), post, accepted, fell_back, stats)
@@ -1198,6 +1504,20 @@ class FabMap2(PlaceMap):
             fm._train_index = tix
             fm._training_indices = idx
         return fm
+
+
+_LOG_COUNTS: dict = {}
+
+
+def _log_count(k):
+    """``np.log(np.float64(k))`` (numpy's bits), remembered: the number of maxima of a
+    posterior row is almost always 1."""
+    v = _LOG_COUNTS.get(k)
+    if v is None:
+        v = np.log(np.float64(k))
+        if len(_LOG_COUNTS) < 64:
+            _LOG_COUNTS[k] = v
+    return v
 
 
 def _default_codes(d, dq_lo, dq_step):

@@ -52,7 +52,7 @@ from .features import Features
 from .geometry import GeometricCheck, verify_candidates
 from .io import load_npz, save_npz
 from .place_map import PlaceMap, place_match
-from .posterior import logsumexp_rows, top_k
+from .posterior import logsumexp_except, top_k
 from .verification_store import VerificationStore
 
 logger = logging.getLogger(__name__)
@@ -377,7 +377,7 @@ class LoopClosureDetector:
             self._descriptors.add(desc)
         if self.verification_store is not None and self.geometric_verification:
             self.verification_store.add(feats)
-        bits = np.flatnonzero(obs)
+        bits = obs.nonzero()[0]  # obs is 1-D: np.flatnonzero without its ravel per frame
         self._place_bits.frombytes(bits.astype(self._bits_dtype).tobytes())
         self._place_bits_indptr.append(len(self._place_bits))
         self._place_first_frame.append(int(frame_id))
@@ -457,24 +457,30 @@ class LoopClosureDetector:
         self.flush()
         n_places = self.fabmap.n_places
         t0 = time.perf_counter()
-        loglik = self.fabmap.compare_trusted(obs)
-        if self._descriptors is not None and n_places > 0:
-            from .fusion import fuse_descriptor_similarity
-
-            loglik = fuse_descriptor_similarity(loglik, self._descriptors.similarity(desc), self.descriptor_weight)
-        if self._sequence is not None:
-            self._sequence_inputs.append(loglik)
-            loglik = self._sequence.push(loglik)
-        if self.motion_model and n_places > 0:
-            log_prior = self._motion_log_prior(n_places)
+        fused = getattr(self.fabmap, "match_trusted", None)
+        if fused is not None and self._descriptors is None and self._sequence is None \
+                and not (self.motion_model and n_places > 0):
+            # the map scores and normalises in one step (FabMap2), with place_match's bits
+            loglik, log_post, probs = fused(obs)
         else:
-            log_prior = None
-        # the posterior step of PlaceMap.localize, on the fused / sequence scores
-        match = place_match(loglik, log_prior, smoothing=self.fabmap.smoothing)
-        log_post, probs = match.log_posterior, match.posterior
+            loglik = self.fabmap.compare_trusted(obs)
+            if self._descriptors is not None and n_places > 0:
+                from .fusion import fuse_descriptor_similarity
+
+                loglik = fuse_descriptor_similarity(loglik, self._descriptors.similarity(desc), self.descriptor_weight)
+            if self._sequence is not None:
+                self._sequence_inputs.append(loglik)
+                loglik = self._sequence.push(loglik)
+            if self.motion_model and n_places > 0:
+                log_prior = self._motion_log_prior(n_places)
+            else:
+                log_prior = None
+            # the posterior step of PlaceMap.localize, on the fused / sequence scores
+            match = place_match(loglik, log_prior, smoothing=self.fabmap.smoothing)
+            log_post, probs = match.log_posterior, match.posterior
         self._prev_log_post = log_post
         if n_places > 0:
-            best = int(np.argmax(log_post[1:]))
+            best = int(log_post[1:].argmax())  # the method: no np.argmax wrapper per frame
         else:
             best = -1
         inference_ms = (time.perf_counter() - t0) * 1e3
@@ -498,9 +504,9 @@ class LoopClosureDetector:
             elif geometric is not None:  # none passed: report the most probable one's check
                 best = int(order[0])
         if best >= 0:
-            # every hypothesis but the best, in order (np.delete's values, without its cost)
-            others = np.concatenate((log_post[: 1 + best], log_post[2 + best:]))
-            log_odds = float(log_post[1 + best] - logsumexp_rows(others)) if others.size else np.inf
+            # against every hypothesis but the best (logsumexp_rows of them, the same bits)
+            log_odds = float(log_post[1 + best] - logsumexp_except(log_post, 1 + best)) \
+                if log_post.size > 1 else np.inf
             best_frame = self._place_first_frame[best]
             prob = float(probs[1 + best])
         else:

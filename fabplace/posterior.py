@@ -11,8 +11,10 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.special import logsumexp
 
+from ._kernels.inverted import _pairwise_sum_jit, _shift_except_jit
+
 __all__ = ["log_posterior", "smooth", "posterior", "smoothed_posterior", "log_odds", "top_k", "PlaceMatch",
-           "logsumexp_rows"]
+           "logsumexp_rows", "logsumexp_except"]
 
 
 def logsumexp_rows(a, *, keepdims=False):
@@ -64,6 +66,55 @@ def logsumexp_rows(a, *, keepdims=False):
         return out
     out = out[..., 0]
     return out[()] if out.ndim == 0 else out
+
+
+def logsumexp_except(a, index):
+    """``logsumexp_rows`` of a row without one entry, bit for bit, without building that row.
+
+    The per-frame log-odds of a place against every other hypothesis
+    (:class:`~fabplace.loop_closure.LoopClosureDetector`): the same steps as
+    ``logsumexp_rows(np.concatenate((a[:index], a[index + 1:])))`` (maximum, the maxima out
+    of the sum, numpy's exp and pairwise sum), in two kernel calls and three numpy ones.
+
+    Parameters
+    ----------
+    a : ndarray of float64, shape (n,)
+    index : int in [0, n)
+
+    Returns
+    -------
+    float
+        -inf when ``a`` has no other entry.
+    """
+    a = np.asarray(a)
+    if a.ndim != 1 or a.dtype != np.float64:
+        raise ValueError(f"a must be a 1-D float64 array, got {a.dtype} of shape {a.shape}")
+    n = a.size
+    if isinstance(index, bool) or not isinstance(index, (int, np.integer)) or not 0 <= index < n:
+        raise ValueError(f"index must be an integer in [0, {n}), got {index!r}")
+    if n == 1:
+        return -np.inf
+    if not a.flags.c_contiguous:
+        a = np.ascontiguousarray(a)
+    e = np.empty(n - 1)
+    top, cnt = _shift_except_jit(a, n, int(index), e)
+    if not math.isfinite(top):  # nan, +inf or only -inf: scipy's handling
+        return logsumexp_rows(np.concatenate((a[:index], a[index + 1:])))
+    np.exp(e, out=e)
+    s = _pairwise_sum_jit(e, 0, n - 1)
+    m = np.float64(cnt)
+    if s != 0:
+        s = s / m
+    log_m = _LOG_COUNTS.get(cnt)
+    if log_m is None:
+        log_m = np.log(m)
+        if len(_LOG_COUNTS) < 64:
+            _LOG_COUNTS[cnt] = log_m
+    return np.log1p(s) + log_m + np.float64(top)
+
+
+# np.log of small counts of maxima (numpy's bits), remembered: almost always 1
+_LOG_COUNTS: dict = {}
 
 
 def top_k(values: np.ndarray, k: int) -> np.ndarray:

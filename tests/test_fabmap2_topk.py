@@ -9,6 +9,8 @@ the exhaustive one (falling back when the bounds straddle the threshold). The in
 what the windows rely on: posting lists sorted by place id (``update_place`` inserts in
 order) and one-byte upper bounds of the defaults.
 """
+import math
+
 import numpy as np
 import pytest
 from hypothesis import HealthCheck, given, settings
@@ -494,3 +496,208 @@ def test_other_new_place_terms(new_place):
         assert lo <= lse + 1e-9 and lse - 1e-9 <= hi
         t = float(np.exp(sc[0] - lse))
         assert fm.search_pruned(z, 3, threshold=t).accepted is True
+
+
+# ----------------------------------------------------------------- membership bitmaps
+def bitmaps_match_postings(fm, z=None):
+    """Every list with a bitmap row: its bits are exactly its first ``_bm_synced`` postings
+    (numpy unpacking), no more than it has; after a pruned query ``z``, all of them for the
+    lists of z's observed words (each query list with a row is brought up to date)."""
+    ix = fm._index
+    n = fm.n_places
+    for q in np.flatnonzero(ix._bm_slot >= 0):
+        row = ix._bm[ix._bm_slot[q]]
+        bits = np.unpackbits(row.view(np.uint8), bitorder="little")
+        members = np.zeros(bits.size, dtype=np.uint8)
+        synced = ix._bm_synced[q]
+        members[ix.pool[ix.start[q]: ix.start[q] + synced]] = 1
+        if synced > ix.count[q] or not np.array_equal(bits, members) or np.any(bits[n:]):
+            return False
+        if z is not None and z[q] and synced != ix.count[q]:
+            return False
+    return True
+
+
+class _Constants:
+    """Set the pruned top-k's module constants for a block (restored after)."""
+
+    def __init__(self, **values):
+        self.values = values
+
+    def __enter__(self):
+        self.old = {k: getattr(fabmap2_module, k) for k in self.values}
+        for k, v in self.values.items():
+            setattr(fabmap2_module, k, v)
+
+    def __exit__(self, *exc):
+        for k, v in self.old.items():
+            setattr(fabmap2_module, k, v)
+
+
+@settings(**SETTINGS)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 400), window=st.integers(1, 300),
+       k=st.integers(1, 10), zipf=st.booleans(), dup=st.booleans(),
+       probe_cost=st.sampled_from([0.0, 4.0, 1e12]), cand_cost=st.sampled_from([0.0, 32.0, 1e6]),
+       bitmap_div=st.sampled_from([1, 32, 10**9]), bitmaps=st.booleans(),
+       neg_div=st.sampled_from([1, 16, 10**9]))
+def test_bitmaps_and_split_costs_keep_top_k_exact(seed, n, window, k, zipf, dup, probe_cost,
+                                                  cand_cost, bitmap_div, bitmaps, neg_div):
+    """Whatever lists have bitmaps (none, the common ones, all), however cheap probing is
+    (always, by cost, never), wherever the cost model puts the split and whether the
+    negative lists tighten the candidates (never, with many candidates, always), the top k
+    equals the exhaustive one and the bitmaps are exactly the postings."""
+    V = 30
+    fm, Z, rng = _map(seed, V, n, zipf=zipf, dup=dup)
+    fm._index.prune_window = window
+    fm._index.prune_bitmaps = bitmaps
+    with _Constants(_PROBE_COST=probe_cost, _CAND_COST=cand_cost, _BITMAP_DIV=bitmap_div,
+                    _NEG_DIV=neg_div):
+        for _ in range(3):
+            z = _query(Z, rng, V)
+            assert_same_top_k(fm, z, k)
+            res = fm.search_pruned(z, k)
+            _, _, lse = fm.search(z, k)
+            lo, hi = res.log_normaliser
+            assert lo <= lse + 1e-9 and lse - 1e-9 <= hi
+            if not bitmaps:
+                assert res.stats["bits_probed"] == 0
+            assert bitmaps_match_postings(fm, z)
+
+
+def test_bitmaps_are_probed_and_follow_the_map():
+    """On a Zipf map the common lists get bitmaps and the candidates are probed in them;
+    the bitmaps stay exactly the postings through online adds (the map outgrows the
+    bitmaps' columns), batch adds, update_place (postings inserted mid-list: the bitmaps
+    start again) and compaction, and every answer equals the exhaustive one."""
+    V, n = 200, 20_000
+    fm, Z, rng = _map(31, V, n, zipf=True)
+    ix = fm._index
+    ix.prune_window = 4096
+    probed = 0
+    for _ in range(5):
+        z = Z[int(rng.integers(0, n))] & (rng.random(V) < 0.6).astype(np.uint8)
+        ids, sc, _ = fm.search(z, 10)
+        res = fm.search_pruned(z, 10)
+        np.testing.assert_array_equal(res.places, ids)
+        np.testing.assert_array_equal(res.scores, sc)
+        probed += res.stats["bits_probed"]
+        assert bitmaps_match_postings(fm, z)
+    assert probed > 0 and np.count_nonzero(ix._bm_slot >= 0) > 0
+    cols = ix._bm.shape[1]
+    for step in range(1500):
+        z = _query(Z, rng, V)
+        if step % 4 == 0:
+            fm.add(z)
+        elif step % 4 == 3 and step % 100 == 3:
+            fm.update_place(int(rng.integers(0, fm.n_places)), z)
+        else:
+            fm.add_trusted(fm.check_observation(z)[0])
+        if step % 250 == 0:
+            z = _query(Z, rng, V)
+            assert_same_top_k(fm, z, 6)
+            assert bitmaps_match_postings(fm, z)
+    fm.add((rng.random((80_000, V)) < 0.05).astype(np.uint8))  # past the columns' room
+    for _ in range(3):
+        z = _query(Z, rng, V)
+        assert_same_top_k(fm, z, 6)
+        assert bitmaps_match_postings(fm, z)
+    assert ix._bm.shape[1] > cols
+    fm.compact()
+    for _ in range(3):
+        z = _query(Z, rng, V)
+        assert_same_top_k(fm, z, 6)
+        assert bitmaps_match_postings(fm, z)
+
+
+@settings(**SETTINGS)
+@given(w=st.lists(st.floats(1e-6, 50.0), min_size=1, max_size=300))
+def test_float32_partial_sums_stay_upper_bounds(w):
+    """The windows' float32 partial scores (increments rounded up to float32, summed in
+    float32) plus the kernel's allowance for their rounding are >= the exact sum."""
+    w = np.asarray(w, dtype=np.float64)
+    m = w.size
+    w32 = (w * (1.0 + 2.0 ** -22)).astype(np.float32)
+    assert np.all(w32.astype(np.float64) >= w)
+    acc = np.float32(0.0)
+    for x in w32:
+        acc = np.float32(acc + x)
+    allowance = m * (w.sum() + 1.0) * 2.0 ** -23
+    assert float(acc) + allowance >= math.fsum(w.tolist())
+
+
+# ----------------------------------------------------------------- tighter normaliser bound
+@settings(**SETTINGS)
+@given(seed=st.integers(0, 10_000), n=st.integers(1, 400), k=st.integers(1, 8),
+       window=st.integers(1, 300), zipf=st.booleans(), dup=st.booleans())
+def test_pruned_upper_bound_bounds_the_skipped_mass(seed, n, k, window, zipf, dup):
+    """The refined bound (every skipped place at min(theta, default + its positive
+    increments), rounded up) is >= the skipped places' true mass (brute-force scores) and
+    no looser than n_skipped * exp(theta)."""
+    V = 30
+    fm, Z, rng = _map(seed, V, n, zipf=zipf, dup=dup)
+    ix = fm._index
+    ix.prune_window = window
+    for _ in range(3):
+        z = _query(Z, rng, V)
+        _, _, stats, (ex_lo, ex_hi), pruned = ix.pruned(z, k)
+        n0, scored, theta, _ = pruned
+        skipped = np.setdiff1d(np.arange(n), scored)
+        assert skipped.size == stats["places_pruned"]
+        tight = ix.pruned_upper_bound(z, pruned)
+        if skipped.size == 0:
+            assert tight == -np.inf
+            continue
+        true = logsumexp(numpy_scores(fm, z)[skipped])
+        assert true <= tight + 1e-9
+        assert tight <= np.log(skipped.size) + theta + 1e-9
+        # the scored places' part is exact: the first pass's bounds contain the total
+        total = logsumexp(numpy_scores(fm, z))
+        assert ex_lo <= total + 1e-9 <= ex_hi + 2e-9
+        assert total <= np.logaddexp(ex_lo, tight) + 1e-9
+
+
+def test_refined_bounds_decide_where_the_first_ones_straddle():
+    """Weak revisits at a 0.98 threshold on a Zipf map: where n_pruned * exp(theta) leaves
+    the decision open, the refined bound decides some queries without exhaustive search;
+    every decision equals the exhaustive one and every interval contains the exhaustive
+    posterior."""
+    V, n = 300, 40_000
+    fm, Z, rng = _map(41, V, n, zipf=True)
+    refined_only = 0
+    for _ in range(40):
+        z = (Z[int(rng.integers(0, n))] & (rng.random(V) < 0.4)).astype(np.uint8)
+        res = fm.search_pruned(z, 3, threshold=0.98)
+        ids, sc, lse = fm.search(z, 3)
+        p = float(np.exp(sc[0] - lse))
+        assert res.accepted == (p >= 0.98)
+        np.testing.assert_array_equal(res.places, ids)
+        assert res.posterior[0] <= p <= res.posterior[1]
+        lo, hi = res.log_normaliser
+        assert lo <= lse + 1e-9 and lse - 1e-9 <= hi
+        if res.stats["refined"] and not res.fell_back:
+            refined_only += 1
+            first = fm.search_pruned(z, 3)  # no threshold: the first bounds only
+            assert first.posterior[0] < 0.98 <= first.posterior[1]  # they could not decide
+            assert hi <= first.log_normaliser[1]
+    assert refined_only > 0
+
+
+def test_negative_lists_tighten_many_word_queries():
+    """Queries of many words on dense places (most of a window stays a candidate after the
+    positive lists): the negative lists cut the places scored exactly, and the top k stays
+    the exhaustive one with and without them."""
+    V, n = 400, 3000
+    rng = np.random.default_rng(42)
+    tree = random_tree(V, 42, lo=0.02, hi=0.6, correlated=True)
+    fm = FabMap2(tree, p_obs_given_absent=0.005)
+    Z = (rng.random((n, V)) < 0.3).astype(np.uint8)
+    fm.add(Z)
+    scored = {}
+    for neg_div in (10**9, 16):
+        with _Constants(_NEG_DIV=neg_div):
+            scored[neg_div] = []
+            for q in range(6):
+                z = (Z[q * 101] & (rng.random(V) < 0.6)).astype(np.uint8)
+                assert_same_top_k(fm, z, 10)
+                scored[neg_div].append(fm.search_pruned(z, 10).stats["places_scored"])
+    assert np.median(scored[16]) < np.median(scored[10**9])
