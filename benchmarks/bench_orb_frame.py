@@ -20,6 +20,7 @@ the baseline's median. The ratio-test matching is also timed with OpenCV's
 
     python benchmarks/bench_orb_frame.py --frames 300 --json benchmarks/results/orb_frame.json
     python benchmarks/bench_orb_frame.py --frames 1063 --lazy   # the online setting, ~1k places
+    python benchmarks/bench_orb_frame.py --frames 1063 --lazy --variant fabmap1 fabmap2
 
 Stage medians are per frame over the frames (a stage a frame skips counts 0 ms for it);
 ``*_mean`` are means, which show the rare expensive frames (verification) a median hides.
@@ -75,11 +76,12 @@ def opencv_ratio_matches(da, db, ratio):
     return np.asarray(q, dtype=np.int64), np.asarray(t, dtype=np.int64)
 
 
-def run(paths, *, lazy: bool, min_inliers: int):
+def run(paths, *, lazy: bool, min_inliers: int, variant: str = "fabmap1"):
     models = load_models(None, "orb")
     enc = models.encoder
     overrides = [f"loop_closure.min_inliers={min_inliers}",
-                 f"loop_closure.lazy_verification={'true' if lazy else 'false'}"]
+                 f"loop_closure.lazy_verification={'true' if lazy else 'false'}",
+                 f"fabmap.variant={variant}"]
     cfg = resolve_config(overrides)
     fabmap = build_fabmap(models.tree, cfg, models.training_observations)
     det = build_detector(fabmap, cfg)
@@ -145,7 +147,7 @@ def run(paths, *, lazy: bool, min_inliers: int):
     end_to_end = 1e3 * np.median(total)
     base = 1e3 * np.median(extract_alone)
     return {
-        "lazy_verification": lazy, "min_inliers": min_inliers, "n_frames": len(paths),
+        "lazy_verification": lazy, "min_inliers": min_inliers, "variant": variant, "n_frames": len(paths),
         "n_places_at_end": int(det.fabmap.n_places), "n_accepted": n_accepted,
         "stage_ms_median": {s: float(np.median(v)) for s, v in ms.items()},
         "stage_ms_mean": {s: float(np.mean(v)) for s, v in ms.items()},
@@ -167,6 +169,8 @@ def main(argv=None):
     ap.add_argument("--lazy", action="store_true", help="only the lazy-verification run")
     ap.add_argument("--eager", action="store_true", help="only the default (eager) verification run")
     ap.add_argument("--min-inliers", type=int, default=40)
+    ap.add_argument("--variant", nargs="+", default=["fabmap1"], choices=["fabmap1", "fabmap2"],
+                    help="FAB-MAP variant(s) to run, each in turn in the same process (default fabmap1)")
     ap.add_argument("--json", help="write the results here")
     args = ap.parse_args(argv)
     if not DATA.is_dir():
@@ -176,10 +180,10 @@ def main(argv=None):
     paths = sorted(DATA.glob("*.png"))[: args.frames]
     modes = [True] if args.lazy else [False] if args.eager else [False, True]
     results = []
-    for lazy in modes:
-        r = run(paths, lazy=lazy, min_inliers=args.min_inliers)
+    for variant, lazy in [(v, lz) for v in args.variant for lz in modes]:
+        r = run(paths, lazy=lazy, min_inliers=args.min_inliers, variant=variant)
         results.append(r)
-        print(f"lazy_verification={lazy}: {r['n_frames']} frames, {r['n_places_at_end']} places at the end, "
+        print(f"{variant}, lazy_verification={lazy}: {r['n_frames']} frames, {r['n_places_at_end']} places at the end, "
               f"{r['n_verified_pairs']} pairs verified")
         for s in STAGES:
             print(f"  {s:14s} median {r['stage_ms_median'][s]:7.3f} ms   mean {r['stage_ms_mean'][s]:7.3f} ms")

@@ -40,15 +40,27 @@ def searched_lists(r):
     return [row[row >= 0] for row in r.clusters]
 
 
-def assert_same(a, b, metric):
-    np.testing.assert_array_equal(a.map_index, b.map_index)
-    np.testing.assert_array_equal(a.cluster, b.cluster)
+def assert_same(a, b, metric, cm=None, Q=None):
     np.testing.assert_array_equal(a.n_distance_evaluations, b.n_distance_evaluations)
     np.testing.assert_array_equal(a.clusters, b.clusters)
     if metric == "euclidean":  # same pairs through the same cdist: bit-identical
+        np.testing.assert_array_equal(a.map_index, b.map_index)
+        np.testing.assert_array_equal(a.cluster, b.cluster)
         np.testing.assert_array_equal(a.distance, b.distance)
-    else:  # matrix products of different shapes may differ in the last bit
-        np.testing.assert_allclose(a.distance, b.distance, rtol=1e-12, atol=1e-14)
+        return
+    # matrix products of different shapes may differ in the last bit, so two images at the
+    # same distance (a tie, e.g. parallel vectors under cosine) may be ordered either way;
+    # anything else must agree exactly
+    np.testing.assert_allclose(a.distance, b.distance, rtol=1e-12, atol=1e-14)
+    differ = a.map_index != b.map_index
+    same = ~differ
+    np.testing.assert_array_equal(a.cluster[same], b.cluster[same])
+    if differ.any():
+        assert cm is not None and Q is not None, "picks differ; pass cm and Q to check they tie"
+        for i in np.flatnonzero(differ):
+            d = pairwise_distances(Q[i:i + 1], cm.descriptors[[a.map_index[i], b.map_index[i]]], metric)[0]
+            assert abs(d[0] - d[1]) <= 1e-12 + 1e-12 * abs(d[1]), (i, d)
+            assert np.isclose(d[0], a.distance[i], rtol=1e-12, atol=1e-14)
 
 
 # ------------------------------------------------------------------ batched = per query
@@ -66,7 +78,7 @@ def test_batched_fine_step_equals_per_query(seed, metric, singletons, ties):
     D_rep = pairwise_distances(Q, cm.representatives, metric)
     ks = rng.integers(1, cm.n_clusters + 1, len(Q))
     batched = coarse_to_fine(cm, Q, D_rep, 1, n_search=ks)
-    assert_same(batched, fine_step_per_query(cm, Q, searched_lists(batched)), metric)
+    assert_same(batched, fine_step_per_query(cm, Q, searched_lists(batched)), metric, cm, Q)
     np.testing.assert_array_equal((batched.clusters >= 0).sum(axis=1), ks)
 
 
@@ -76,7 +88,7 @@ def test_localizer_top_k_and_auto_equal_per_query(metric):
     cm = CompactMap.from_labels(X, labels, metric=metric)
     for top_k in (1, 3, "auto"):
         r = HierarchicalLocalizer(cm, top_k=top_k).localize(Q)
-        assert_same(r, fine_step_per_query(cm, Q, searched_lists(r)), metric)
+        assert_same(r, fine_step_per_query(cm, Q, searched_lists(r)), metric, cm, Q)
 
 
 def test_per_query_reference_is_brute_force_over_the_members():
