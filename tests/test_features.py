@@ -210,3 +210,33 @@ def test_small_images_are_upsampled_and_keypoints_stay_in_original_pixels(cls):
     # the same image already large enough is not resized: identical to min_side=0
     big = cv2.resize(small, (240, 180), interpolation=cv2.INTER_CUBIC)
     assert cls().extract(big) == cls(min_side=0).extract(big)
+
+
+def _keypoint_rows_reference(keypoints):
+    """One (x, y, size, angle) tuple per keypoint, read attribute by attribute."""
+    return np.array([(k.pt[0], k.pt[1], k.size, k.angle) for k in keypoints], dtype=np.float32).reshape(-1, 4)
+
+
+def test_keypoint_conversion_equals_reading_each_keypoint():
+    from hypothesis import given, settings
+    from hypothesis import strategies as st
+
+    from fabplace.features import _keypoints_to_array
+
+    coord = st.floats(-1e4, 1e4, allow_nan=False, width=32)
+
+    @settings(max_examples=60, deadline=None)
+    @given(st.lists(st.tuples(coord, coord, st.floats(0.5, 500, width=32), st.floats(-1, 360, width=32)),
+                    max_size=50))
+    def check(rows):
+        kps = [cv2.KeyPoint(x, y, s, a) for x, y, s, a in rows]
+        got = _keypoints_to_array(kps)
+        assert got.dtype == np.float32 and got.shape == (len(rows), 4)
+        np.testing.assert_array_equal(got, _keypoint_rows_reference(kps))
+
+    check()
+    # and on what OpenCV's detector really returns
+    img = cv2.GaussianBlur(np.random.default_rng(0).integers(0, 256, (192, 240), dtype=np.uint8), (0, 0), 1.0)
+    kps = cv2.ORB_create(500).detect(img, None)
+    assert len(kps) > 50
+    np.testing.assert_array_equal(_keypoints_to_array(kps), _keypoint_rows_reference(kps))
