@@ -24,7 +24,6 @@ The run's outputs say what was used: :meth:`OnlineAdaptation.report` (``summary.
 """
 from __future__ import annotations
 
-import itertools
 import logging
 import os
 from dataclasses import dataclass
@@ -36,7 +35,7 @@ from ..exceptions import FormatError
 from ..features import Features
 from ..loop_closure import LoopClosureDetector, LoopClosureResult
 from ..training import fit_models_to_frames, observation_bits
-from .protocol import build_detector, build_fabmap
+from .protocol import build_detector, build_fabmap, encode_frames
 
 logger = logging.getLogger(__name__)
 
@@ -144,36 +143,19 @@ def encode_frame_parts(encoder, images: Iterable, *, descriptor=None, features: 
         ``(parts, features, descriptor)``: FrameParts (None for a skipped image), Features
         or None, float (D,) or None.
     """
-    import cv2
+    return encode_frames(encoder, images, descriptor=descriptor, features=features, start=start,
+                         on_bad_image=on_bad_image, skipped=skipped, downscaled=downscaled,
+                         encode_one=_frame_parts_of)
 
-    from ..encoder import BAD_IMAGE_POLICIES, bad_image_reason, descriptor_input
-    from ..exceptions import FabplaceError, ImageError
-    from ..frame_sources import Frame
 
-    if on_bad_image not in BAD_IMAGE_POLICIES:
-        raise ValueError(f"on_bad_image must be one of {BAD_IMAGE_POLICIES}, got {on_bad_image!r}")
-    for k, p in enumerate(itertools.islice(images, start, None)):
-        frame = p if isinstance(p, Frame) else None
-        source = p if frame is None else frame.load()
-        try:
-            img, info = encoder.load_image(source)
-            feats = encoder.extractor.extract(img) if encoder.uses_words else None
-            words = (encoder.vocabulary.transform_words(feats.descriptors) if feats is not None
-                     else np.zeros(0, dtype=np.int64))
-            raw = tuple(encoder.compute_descriptors(img))
-            desc = None if descriptor is None else descriptor.compute(descriptor_input(descriptor, img))
-        except (FabplaceError, ValueError, cv2.error) as exc:
-            reason = bad_image_reason(p if frame is None else frame.label, start + k, exc)
-            if on_bad_image == "error":
-                raise ImageError(reason) from exc
-            logger.warning("skipping a bad image: %s", reason)
-            if skipped is not None:
-                skipped[start + k] = reason
-            yield None, None, None
-            continue
-        if downscaled is not None and info.downscaled:
-            downscaled.append(start + k)
-        yield FrameParts(np.asarray(words, dtype=np.int64), raw), (feats if features else None), desc
+def _frame_parts_of(encoder, source):
+    """One image's :class:`FrameParts` (words and raw global descriptors) and local features."""
+    img, info = encoder.load_image(source)
+    feats = encoder.extractor.extract(img) if encoder.uses_words else None
+    words = (encoder.vocabulary.transform_words(feats.descriptors) if feats is not None
+             else np.zeros(0, dtype=np.int64))
+    raw = tuple(encoder.compute_descriptors(img))
+    return FrameParts(np.asarray(words, dtype=np.int64), raw), feats, img, info
 
 
 class OnlineAdaptation:

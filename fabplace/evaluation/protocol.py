@@ -199,9 +199,15 @@ def run_sequence(
                       keep_log_posterior=True)
 
 
+def _observation_of(encoder, source):
+    """``encode_frames``'s default per-image step: the observation bits and local features."""
+    obs, img, info = encoder.encode_image(source)
+    return obs.bits, obs.features, img, info
+
+
 def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool = True,
                   start: int = 0, on_bad_image: str = "error", skipped: dict | None = None,
-                  downscaled: list | None = None) -> Iterable[tuple]:
+                  downscaled: list | None = None, encode_one=None) -> Iterable[tuple]:
     """Encode images one at a time, for :func:`run_frames` (nothing is kept afterwards).
 
     Each image is read once; its observation, local features and whole-image descriptor are
@@ -228,11 +234,16 @@ def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool 
         Receives ``{image index: reason}`` for every image skipped.
     downscaled : list, optional
         Receives the index of every image shrunk to the working resolution.
+    encode_one : callable, optional
+        ``encode_one(encoder, source) -> (payload, features, image, info)``: what is made of
+        one image (default: its observation bits and local features). The bad-image policy,
+        the descriptor and the bookkeeping above are the same whatever it yields.
 
     Yields
     ------
     tuple
-        ``(bits, features, descriptor)``: uint8 (n_bits,), Features or None, float (D,) or None.
+        ``(bits, features, descriptor)``: uint8 (n_bits,) (or ``encode_one``'s payload),
+        Features or None, float (D,) or None.
         Images are read at the encoder's working resolution (``encoder.max_side``).
     """
     import itertools
@@ -249,7 +260,8 @@ def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool 
         frame = p if isinstance(p, Frame) else None
         try:
             # a frame's pixels are decoded here, so a bad one meets the bad-image policy too
-            obs, img, info = encoder.encode_image(p if frame is None else frame.load())
+            payload, feats, img, info = (encode_one or _observation_of)(
+                encoder, p if frame is None else frame.load())
             desc = None if descriptor is None else descriptor.compute(descriptor_input(descriptor, img))
         except (FabplaceError, ValueError, cv2.error) as exc:
             reason = bad_image_reason(p if frame is None else frame.label, start + k, exc)
@@ -262,7 +274,7 @@ def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool 
             continue
         if downscaled is not None and info.downscaled:
             downscaled.append(start + k)
-        yield obs.bits, (obs.features if features else None), desc
+        yield payload, (feats if features else None), desc
 
 
 def run_frames(
