@@ -185,3 +185,16 @@ class ServiceServer:
             self.proc.send_signal(signal.SIGKILL)
             self.proc.wait(timeout=30)
         self.log.close()
+
+
+def demo_revisit_folder(folder: Path, n: int) -> Path:
+    """``folder`` with the demo's first ``n`` frames and the first ``n`` of its revisit
+    (demo frames 24 on), as symlinks: a short run in which loop closures happen."""
+    from importlib import resources
+
+    demo = Path(str(resources.files("fabplace") / "data" / "demo" / "images"))
+    paths = sorted(demo.glob("*.png"))
+    for p in paths[:n] + paths[24:24 + n]:
+        (folder / p.name).symlink_to(p)
+    return folder
+

@@ -5,8 +5,6 @@ import signal
 import subprocess
 import sys
 import time
-from importlib import resources
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -21,9 +19,9 @@ from fabplace.features import Features
 from fabplace.loop_closure import LoopClosureDetector
 from fabplace.posterior import top_k
 from fabplace.verification_store import VerificationStore
+from helpers import demo_revisit_folder
 
 V = 120
-DEMO = Path(str(resources.files("fabplace") / "data" / "demo" / "images"))
 
 
 @pytest.fixture(scope="module")
@@ -182,11 +180,7 @@ RUN_ARGS = ["--window", "3", "-q"]
 @pytest.fixture(scope="module")
 def images(tmp_path_factory):
     """20 demo frames: the first visit and part of its revisit (loop closures happen)."""
-    d = tmp_path_factory.mktemp("images")
-    paths = sorted(DEMO.glob("*.png"))
-    for p in paths[:10] + paths[24:34]:
-        (d / p.name).symlink_to(p)
-    return d
+    return demo_revisit_folder(tmp_path_factory.mktemp("images"), 10)
 
 
 @pytest.fixture(scope="module")

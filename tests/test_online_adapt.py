@@ -31,6 +31,7 @@ from fabplace.evaluation.protocol import build_detector, build_fabmap, encode_fr
 from fabplace.features import Features
 from fabplace.loop_closure import LoopClosureDetector
 from fabplace.training import fit_models_to_frames, load_models
+from helpers import demo_revisit_folder
 
 DEMO = Path(str(resources.files("fabplace") / "data" / "demo" / "images"))
 N = 16  # the fewest frames the shipped models (4 quantile bins) can be refitted on
@@ -241,11 +242,7 @@ RUN_ARGS = ["--window", "3", "-q"]
 @pytest.fixture(scope="module")
 def images(tmp_path_factory):
     """24 demo frames: a first visit and part of its revisit."""
-    d = tmp_path_factory.mktemp("images")
-    paths = sorted(DEMO.glob("*.png"))
-    for p in paths[:12] + paths[24:36]:
-        (d / p.name).symlink_to(p)
-    return d
+    return demo_revisit_folder(tmp_path_factory.mktemp("images"), 12)
 
 
 @pytest.fixture(scope="module")
