@@ -87,6 +87,15 @@ def assert_same_top_k(fm, z, k):
     return ids_p
 
 
+def assert_normaliser_bounded(fm, z, k):
+    """The pruned search's log-normaliser interval holds the exhaustive one; returns its result."""
+    res = fm.search_pruned(z, k)
+    _, _, lse = fm.search(z, k)
+    lo, hi = res.log_normaliser
+    assert lo <= lse + 1e-9 and lse - 1e-9 <= hi
+    return res
+
+
 @settings(**SETTINGS)
 @given(seed=st.integers(0, 10_000), V=st.integers(2, 40), n=st.integers(0, 300),
        k=st.integers(0, 12), zipf=st.booleans(), dup=st.booleans(),
@@ -293,10 +302,7 @@ def test_any_window_and_seed_budget(seed, n, window, seed_budget, k, zipf, dup):
     for _ in range(3):
         z = _query(Z, rng, V)
         assert_same_top_k(fm, z, k)
-        res = fm.search_pruned(z, k)
-        _, _, lse = fm.search(z, k)
-        lo, hi = res.log_normaliser
-        assert lo <= lse + 1e-9 and lse - 1e-9 <= hi
+        res = assert_normaliser_bounded(fm, z, k)
         assert res.stats["places_scored"] + res.stats["places_pruned"] == fm.n_places
 
 
@@ -555,10 +561,7 @@ def test_bitmaps_and_split_costs_keep_top_k_exact(seed, n, window, k, zipf, dup,
         for _ in range(3):
             z = _query(Z, rng, V)
             assert_same_top_k(fm, z, k)
-            res = fm.search_pruned(z, k)
-            _, _, lse = fm.search(z, k)
-            lo, hi = res.log_normaliser
-            assert lo <= lse + 1e-9 and lse - 1e-9 <= hi
+            res = assert_normaliser_bounded(fm, z, k)
             if not bitmaps:
                 assert res.stats["bits_probed"] == 0
             assert bitmaps_match_postings(fm, z)
