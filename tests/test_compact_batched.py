@@ -43,14 +43,10 @@ def searched_lists(r):
 def assert_same(a, b, metric, cm=None, Q=None):
     np.testing.assert_array_equal(a.n_distance_evaluations, b.n_distance_evaluations)
     np.testing.assert_array_equal(a.clusters, b.clusters)
-    if metric == "euclidean":  # same pairs through the same cdist: bit-identical
-        np.testing.assert_array_equal(a.map_index, b.map_index)
-        np.testing.assert_array_equal(a.cluster, b.cluster)
-        np.testing.assert_array_equal(a.distance, b.distance)
-        return
-    # matrix products of different shapes may differ in the last bit, so two images at the
-    # same distance (a tie, e.g. parallel vectors under cosine) may be ordered either way;
-    # anything else must agree exactly
+    # the batched euclidean step sums in four running sums (the per-query reference goes
+    # through cdist) and matrix products of different shapes may differ in the last bit, so
+    # two images at the same distance (a tie: duplicates, parallel vectors under cosine) may
+    # be ordered either way; anything else must agree exactly
     np.testing.assert_allclose(a.distance, b.distance, rtol=1e-12, atol=1e-14)
     differ = a.map_index != b.map_index
     same = ~differ
@@ -258,3 +254,42 @@ def test_cli_hierarchical_auto_and_options(tmp_path, capsys):
     for bad in (["--miss-rate", "1.5"], ["--top-k-clusters", "some"], ["--top-k-clusters", "0"]):
         with pytest.raises(SystemExit):
             main(["evaluate", str(DEMO), "--hierarchical", "--out", str(tmp_path / "x"), "-q", *bad])
+
+
+# ------------------------------------------------------------------ the fine-step kernel
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 10_000), d=st.integers(1, 13), duplicates=st.booleans())
+def test_nearest_kernel_equals_numpy_brute_force(seed, d, duplicates):
+    """The compiled fine step against a numpy reference over the same (query, cluster) pairs:
+    the nearest member's distance to 1e-12 and, away from ties, the same image; with
+    duplicated rows (exact ties) the smaller image index, whatever the order of the pairs."""
+    from fabplace._kernels.nearest import _nearest_in_clusters_jit
+
+    rng = np.random.default_rng(seed)
+    n, n_c, n_q = 40, 6, 12
+    X = rng.normal(size=(n, d))
+    if duplicates:
+        X[rng.integers(0, n, 10)] = X[rng.integers(0, n, 10)]
+    Q = np.concatenate([rng.normal(size=(n_q - 3, d)), X[rng.integers(0, n, 3)]])
+    labels = rng.integers(0, n_c, n)
+    cm = CompactMap.from_labels(X, labels)
+    members = np.ascontiguousarray(cm.descriptors[cm.indices])
+    pairs = [(i, a) for i in range(n_q) for a in range(cm.n_clusters) if rng.random() < 0.5]
+    pairs = [pairs[k] for k in rng.permutation(len(pairs))]
+    qi = np.array([p[0] for p in pairs], dtype=np.int64)
+    ca = np.array([p[1] for p in pairs], dtype=np.int64)
+    best_d, best_j = np.full(n_q, np.inf), np.full(n_q, np.iinfo(np.int64).max)
+    _nearest_in_clusters_jit(Q, members, cm.indptr.astype(np.int64), cm.indices.astype(np.int64),
+                             qi, ca, best_d, best_j)
+    for i in range(n_q):
+        cand = np.sort(np.concatenate([cm.members(int(a)) for a in ca[qi == i]] or [np.zeros(0, int)]))
+        if cand.size == 0:
+            assert best_d[i] == np.inf
+            continue
+        ref = np.sqrt(((X[cand] - Q[i]) ** 2).sum(axis=1))
+        assert np.isclose(best_d[i], ref.min(), rtol=1e-12, atol=1e-15), i
+        close = cand[ref <= ref.min() * (1 + 1e-12) + 1e-15]
+        assert best_j[i] in close, (i, best_j[i], close)
+        exact = cand[ref == ref.min()]
+        if exact.size > 1 and np.ptp(ref[np.isin(cand, close)]) == 0:
+            assert best_j[i] == exact.min()  # an exact tie goes to the smaller image

@@ -2,9 +2,10 @@
 
 1. coarse: the top-K cluster representatives nearest to the query (K fixed, or per query by
    the calibrated gap rule: :func:`clusters_searched`, :func:`calibrate_gap_ratio`);
-2. fine: the nearest member image inside those clusters, batched: the queries are grouped
-   by searched cluster and each cluster takes one distance call (:func:`coarse_to_fine`;
-   :func:`fine_step_per_query` is the per-query reference it equals);
+2. fine: the nearest member image inside those clusters, batched (:func:`coarse_to_fine`):
+   euclidean in one compiled loop over every (query, searched cluster) pair, cosine and
+   correlation in one distance call per searched cluster over all its queries
+   (:func:`fine_step_per_query` is the per-query reference it equals, up to ties);
 3. the position estimate is that image's capture position.
 
 Also the flat reference, :func:`brute_force_localize`. Cost is counted in distance
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._kernels.nearest import _nearest_in_clusters_jit
 from ..compact import EXCLUDED, CompactMap, as_descriptors
 from ..descriptors.distances import check_metric, pairwise_distances
 
@@ -213,9 +215,13 @@ def coarse_to_fine(cm: CompactMap, Q, D_rep, top_k, *, n_search=None,
     """Batched fine step given the query-representative distances ``D_rep`` (n_q, n_c).
 
     Query i searches its ``n_search[i]`` nearest clusters (default ``top_k`` for every
-    query, clipped to n_c). The queries are grouped by searched cluster: one distance call
-    per cluster over its members and all the queries sent to it, not one per query. The
-    result equals :func:`fine_step_per_query` exactly.
+    query, clipped to n_c). Euclidean: one compiled loop over every (query, searched
+    cluster) pair (a distance call per cluster cost ~20 us of fixed overhead, more than its
+    arithmetic on maps of a few hundred images); cosine and correlation: the queries grouped
+    by searched cluster, one distance call per cluster. The result equals
+    :func:`fine_step_per_query` up to the last bit of the distances (the loop sums four
+    running sums, cdist one): images at equal distance may be picked either way, every
+    other pick is the same.
 
     Parameters
     ----------
@@ -256,31 +262,24 @@ def coarse_to_fine(cm: CompactMap, Q, D_rep, top_k, *, n_search=None,
     one = sizes[ca] == 1
     # candidates (query, distance, image): a singleton's representative is its image, so its
     # distance is the coarse one; every other searched cluster gives each of its queries one
-    cand_q, cand_d, cand_j = [qi[one]], [D_rep[qi[one], ca[one]]], [first[ca[one]]]
-    qi, ca = qi[~one], ca[~one]
-    if qi.size:
-        Xs = _sorted_members(cm) if members is None else members
-        g = np.argsort(ca, kind="stable")
-        qi, ca = qi[g], ca[g]
-        bounds = np.flatnonzero(np.diff(ca)) + 1
-        euclidean = cm.metric == "euclidean"
-        if euclidean:  # the inputs are validated: the kernel pairwise_distances calls, directly
-            from scipy.spatial.distance import cdist
-        for sel, a in zip(np.split(qi, bounds), ca[np.concatenate(([0], bounds))]):
-            lo, hi = cm.indptr[a], cm.indptr[a + 1]
-            D = cdist(Q[sel], Xs[lo:hi], "euclidean") if euclidean else \
-                pairwise_distances(Q[sel], Xs[lo:hi], cm.metric)
-            arg = np.argmin(D, axis=1)  # members in increasing image order: ties -> smaller
-            cand_q.append(sel)
-            cand_d.append(D[np.arange(sel.size), arg])
-            cand_j.append(cm.indices[lo + arg])
-    cq, cd, cj = (np.concatenate(c) for c in (cand_q, cand_d, cand_j))
+    cq, cd, cj = qi[one], D_rep[qi[one], ca[one]], first[ca[one]]
     # per query: the smallest distance, then among equal ones the smallest image index
     best_d = np.full(n_q, np.inf)
     np.minimum.at(best_d, cq, cd)
     tie = cd == best_d[cq]
     best_j = np.full(n_q, np.iinfo(np.int64).max, dtype=np.int64)
     np.minimum.at(best_j, cq[tie], cj[tie])
+    qi, ca = qi[~one], ca[~one]
+    if qi.size:
+        Xs = _sorted_members(cm) if members is None else members
+        if cm.metric == "euclidean":  # one compiled loop over the (query, cluster) pairs
+            _nearest_in_clusters_jit(np.ascontiguousarray(Q, dtype=np.float64), Xs,
+                                     cm.indptr.astype(np.int64, copy=False),
+                                     cm.indices.astype(np.int64, copy=False),
+                                     qi.astype(np.int64, copy=False), ca.astype(np.int64, copy=False),
+                                     best_d, best_j)
+        else:  # one distance call per cluster (the unit-row products of cosine / correlation)
+            _nearest_per_cluster(cm, Q, Xs, qi, ca, best_d, best_j)
     clusters = np.where(searched, order, EXCLUDED).astype(np.int64)
     rep_dist = np.where(searched, np.take_along_axis(D_rep, order, axis=1), np.inf)
     return LocalizationResult(
@@ -291,6 +290,22 @@ def coarse_to_fine(cm: CompactMap, Q, D_rep, top_k, *, n_search=None,
         clusters=clusters,
         cluster_distance=rep_dist,
     )
+
+
+def _nearest_per_cluster(cm: CompactMap, Q, Xs, qi, ca, best_d, best_j) -> None:
+    """The fine step's nearest members, one :func:`pairwise_distances` call per searched
+    cluster over all its queries; updates ``best_d`` / ``best_j`` in place (ties: the
+    smaller image index), as :func:`_nearest_in_clusters_jit` does for euclidean."""
+    g = np.argsort(ca, kind="stable")
+    qi, ca = qi[g], ca[g]
+    bounds = np.flatnonzero(np.diff(ca)) + 1
+    for sel, a in zip(np.split(qi, bounds), ca[np.concatenate(([0], bounds))]):
+        lo, hi = cm.indptr[a], cm.indptr[a + 1]
+        D = pairwise_distances(Q[sel], Xs[lo:hi], cm.metric)
+        arg = np.argmin(D, axis=1)  # members in increasing image order: ties -> smaller
+        d, j = D[np.arange(sel.size), arg], cm.indices[lo + arg]
+        better = (d < best_d[sel]) | ((d == best_d[sel]) & (j < best_j[sel]))
+        best_d[sel[better]], best_j[sel[better]] = d[better], j[better]
 
 
 def fine_step_per_query(cm: CompactMap, Q, clusters) -> LocalizationResult:
@@ -361,7 +376,7 @@ class HierarchicalLocalizer:
     Ties (equal distances) go, in the coarse step, to the cluster whose first member has the
     smaller image index and, in the fine step, to the smaller image index; so singleton
     clusters give exactly :func:`brute_force_localize`, ties included. The fine step is
-    batched (:func:`coarse_to_fine`): one distance call per searched cluster, over a copy of
+    batched (:func:`coarse_to_fine`), over a copy of
     the assigned descriptors in cluster order kept by the localizer (n_assigned x D float64).
     """
 
