@@ -117,6 +117,10 @@ SCHEMA: dict[str, Any] = {
         "max_false_alarms": Option("float", None, "verification also needs the geometry's number of "
                                    "false alarms <= this (1 is customary; none = inlier count only)",
                                    low=0, low_open=True, nullable=True),
+        # FAB-MAP's posterior saturates near 1 for many frames; ranking them by appearance
+        # alone put weakly verified false closures above strongly verified true ones
+        "geometric_evidence": Option("bool", True, "rank verified detections by appearance log-odds "
+                                     "+ the geometry's -ln(number of false alarms)"),
         "ratio": _prob(0.8, "Lowe ratio of the feature matches", low_open=True),
         "verify_top_k": Option("int", 5, "candidates verified per frame", low=1),
         # True: RANSAC only for candidates already above the threshold (same accepted

@@ -36,6 +36,7 @@ answers, bit for bit, as one that never stopped.
 from __future__ import annotations
 
 import logging
+import math
 import numbers
 import os
 import time
@@ -57,6 +58,8 @@ from .verification_store import VerificationStore
 
 logger = logging.getLogger(__name__)
 
+_LN10 = math.log(10.0)
+
 
 STATE_KIND = "loop_closure_state"
 STATE_VERSION = 1
@@ -67,6 +70,7 @@ _STATE_PARAMS = (
     "lazy_verification", "consistency", "consistency_tolerance", "motion_model", "p_new_place",
     "motion_bias", "random_state", "descriptor_weight", "similarity", "sequence_length",
     "sequence_temperature", "sequence_contrast_window", "sequence_contrast", "max_false_alarms",
+    "geometric_evidence",
 )
 
 
@@ -89,7 +93,9 @@ class LoopClosureResult:
     log_odds : float
         Unsmoothed log(p / (1 - p)) of the best place: the ranking score.
     score : float
-        ``log_odds`` after the gates (``-inf`` when a gate rejected the candidate).
+        The ranking score: ``log_odds`` after the gates (``-inf`` when a gate rejected the
+        candidate), plus, with ``geometric_evidence``, the verified geometry's evidence
+        ``-ln NFA`` (natural log of its a-contrario number of false alarms).
     accepted : bool
         Loop closure declared: probability >= threshold and every enabled gate passed.
     n_places : int
@@ -140,6 +146,16 @@ class LoopClosureDetector:
         Geometric verification also needs the a-contrario number of false alarms of the
         fitted geometry to be at most this (:func:`fabplace.geometry.log10_false_alarms`);
         None (default here): the inlier count alone decides.
+    geometric_evidence : bool, default True
+        The ranking score of a verified candidate is its appearance log-odds plus the
+        evidence of its geometry, ``-ln NFA`` (:func:`fabplace.geometry.log10_false_alarms`:
+        the a-contrario bound on how often unrelated images would give that many inliers,
+        i.e. a likelihood ratio of "same place" against "chance" for the geometry). The
+        posterior, the acceptance and ``log_odds`` are unchanged; only the order of the
+        detections (precision-recall curves, recall at 100 % precision) uses it. Why:
+        FAB-MAP's posterior saturates near 1 for hundreds of frames, and among those a false
+        closure with a weak geometry outranked true ones with strong geometry. False: the
+        appearance log-odds alone (fabplace before 2026-12-21).
     ratio : float, default 0.8
         Lowe ratio for descriptor matching.
     verify_top_k : int, default 5
@@ -218,6 +234,7 @@ class LoopClosureDetector:
         sequence_contrast_window: int | None = 10,  # fabplace.sequence.DEFAULT_CONTRAST_WINDOW
         sequence_contrast: str = "blend",
         max_false_alarms: float | None = None,
+        geometric_evidence: bool = True,
         verification_store: VerificationStore | None = None,
     ):
         from .fusion import DescriptorMap
@@ -241,6 +258,7 @@ class LoopClosureDetector:
         self.max_false_alarms = None if max_false_alarms is None else float(max_false_alarms)
         if self.max_false_alarms is not None and not (0.0 < self.max_false_alarms < float("inf")):
             raise ValueError(f"max_false_alarms must be a finite number > 0 or None; got {max_false_alarms}")
+        self.geometric_evidence = bool(geometric_evidence)
         self.ratio = float(ratio)
         if int(verify_top_k) < 1:
             raise ValueError(f"verify_top_k must be >= 1, got {verify_top_k}")
@@ -512,6 +530,9 @@ class LoopClosureDetector:
         else:
             best_frame, prob, log_odds = -1, 0.0, -np.inf
         score = log_odds if verified else -np.inf
+        if verified and geometric is not None and self.geometric_evidence \
+                and math.isfinite(geometric.log10_nfa):
+            score = score - geometric.log10_nfa * _LN10  # + ln(1 / NFA), in nats like log_odds
         detection = bool(best >= 0 and prob >= self.threshold and score > -np.inf)
         consistent = None
         accepted = detection
@@ -657,6 +678,8 @@ class LoopClosureDetector:
             config = dict(params["config"])
             # states written before the blend existed used the window as SeqSLAM's local z-score
             config.setdefault("sequence_contrast", "local")
+            # and ranked by appearance alone before the geometry's evidence existed
+            config.setdefault("geometric_evidence", False)
             ident = params["map"]
             vel = arrays.get("sequence_velocities")
             det = cls(fabmap, **config, sequence_velocities=vel)

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import logging
+import platform
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -335,11 +336,34 @@ def load_models(directory=None, name: str = DEFAULT_MODEL_NAME) -> Models:
     return Models(encoder=encoder, tree=tree, training_observations=X, source=str(directory / name))
 
 
+def library_versions() -> dict[str, str]:
+    """Versions of the libraries whose results a training depends on.
+
+    The same recipe and seed give other words on other versions (scikit-learn's k-means,
+    OpenCV's SIFT, the BLAS under numpy): the shipped bundle of 2026-12-13 could not be
+    rebuilt bit for bit on the versions of 2026-12-21. Saved with every trained bundle.
+    """
+    from importlib import metadata
+
+    out = {"python": platform.python_version()}
+    for dist in ("numpy", "scipy", "scikit-learn", "opencv-python-headless", "numba"):
+        try:
+            out[dist] = metadata.version(dist)
+        except metadata.PackageNotFoundError:
+            out[dist] = "absent"
+    return out
+
+
 def save_models(models: Models, directory, name: str = DEFAULT_MODEL_NAME, *, params: dict | None = None) -> list[Path]:
-    """Write the three files :func:`load_models` reads."""
+    """Write the three files :func:`load_models` reads.
+
+    ``params`` (JSON-ready) go into the training observations' header, with the library
+    versions of :func:`library_versions` under ``"trained_with"``.
+    """
     from .io import save_observations
 
     directory = Path(directory)
+    params = {**(params or {}), "trained_with": library_versions()}
     return [
         models.encoder.save(directory / f"{name}.encoder.npz"),
         models.tree.save(directory / f"{name}.tree.npz"),

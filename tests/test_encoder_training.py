@@ -90,9 +90,18 @@ def test_train_save_load_round_trip(tmp_path):
     models = train_models(images, extractor="orb", n_words=64, random_state=0)
     assert models.encoder.vocabulary.metric_ == "hamming"
     assert models.training_observations.shape == (12, 64)
-    save_models(models, tmp_path, "m")
+    save_models(models, tmp_path, "m", params={"recipe": "test"})
     again = load_models(tmp_path, "m")
     assert np.array_equal(again.training_observations, models.training_observations)
+    # the library versions a training depends on are recorded beside the caller's params
+    from importlib import metadata
+
+    from fabplace.io import peek_params
+
+    saved = peek_params(tmp_path / "m.train.npz")
+    assert saved["recipe"] == "test"
+    assert saved["trained_with"]["numpy"] == np.__version__
+    assert saved["trained_with"]["scikit-learn"] == metadata.version("scikit-learn")
     assert np.array_equal(again.tree.parent_, models.tree.parent_)
     img = images[3]
     assert np.array_equal(again.encoder.encode(img).bits, models.encoder.encode(img).bits)

@@ -122,6 +122,7 @@ def build_detector(fabmap: FabMap, config: dict, *, verification_store=None) -> 
         geometric_verification=lc["geometric_verification"],
         min_inliers=lc["min_inliers"],
         max_false_alarms=lc.get("max_false_alarms"),
+        geometric_evidence=lc.get("geometric_evidence", True),
         ratio=lc["ratio"],
         verify_top_k=lc["verify_top_k"],
         lazy_verification=lc.get("lazy_verification", False),

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -197,7 +198,8 @@ def extraction_report(encoder, images, features, batch: EncodedImages | None = N
 
 
 def verify_traverse(log_likelihood: np.ndarray, query_features, map_features, loop_closure: dict,
-                    random_state: int = 0, *, return_inliers: bool = False):
+                    random_state: int = 0, *, return_inliers: bool = False,
+                    return_evidence: bool = False):
     """Each query's detection after geometric verification: the online detector's rule.
 
     Parameters
@@ -210,6 +212,10 @@ def verify_traverse(log_likelihood: np.ndarray, query_features, map_features, lo
     random_state : int
     return_inliers : bool, default False
         Also return the inlier counts.
+    return_evidence : bool, default False
+        Also return the geometric evidence of each detection (the detector's
+        ``geometric_evidence``): ``-ln NFA`` of the passing reference's geometry, 0 where
+        no reference passed or the bound is not defined.
 
     Returns
     -------
@@ -219,9 +225,12 @@ def verify_traverse(log_likelihood: np.ndarray, query_features, map_features, lo
     inliers : int ndarray, shape (n_query,)
         Only with ``return_inliers``: the inliers of the passing reference, or of the most
         likely one when none passed (the online detector's report); -1 without a candidate.
+    evidence : float ndarray, shape (n_query,)
+        Only with ``return_evidence`` (after ``inliers`` if both), in nats.
     """
     out = np.full(log_likelihood.shape[0], -1, dtype=np.int64)
     inliers = np.full(log_likelihood.shape[0], -1, dtype=np.int64)
+    evidence = np.zeros(log_likelihood.shape[0])
     for i in range(log_likelihood.shape[0]):
         order = top_k(log_likelihood[i, 1:], loop_closure["verify_top_k"])
         out[i], check = verify_candidates(query_features[i], order, map_features.__getitem__,
@@ -230,7 +239,10 @@ def verify_traverse(log_likelihood: np.ndarray, query_features, map_features, lo
                                           random_state=random_state)
         if check is not None:
             inliers[i] = check.n_inliers
-    return (out, inliers) if return_inliers else out
+            if out[i] >= 0 and math.isfinite(check.log10_nfa):
+                evidence[i] = -check.log10_nfa * math.log(10.0)
+    extra = ((inliers,) if return_inliers else ()) + ((evidence,) if return_evidence else ())
+    return (out, *extra) if extra else out
 
 
 def _encode(encoder, images, settings: EvaluationSettings, desc: str) -> tuple[EncodedImages, float]:
@@ -453,10 +465,13 @@ def evaluate_traverses(dataset, models, settings: EvaluationSettings, observatio
     loglik = rescore_traverse(loglik, config, map_descriptors=mdesc, query_descriptors=qdesc)
     tol = settings.tolerance
     gt = dilate_ground_truth(dataset.ground_truth, tol) if tol else np.asarray(dataset.ground_truth, dtype=bool)
-    candidates = inliers = None
+    candidates = inliers = evidence = None
     if lc["geometric_verification"]:
-        candidates, inliers = verify_traverse(loglik, qfeats, mfeats, lc, config.get("random_state", 0),
-                                              return_inliers=True)
+        candidates, inliers, evidence = verify_traverse(
+            loglik, qfeats, mfeats, lc, config.get("random_state", 0), return_inliers=True,
+            return_evidence=True)
+        if not lc.get("geometric_evidence", True):
+            evidence = None
     if any_skipped:
         loglik, candidates = _expand_traverse(loglik, candidates, good_m, good_q,
                                               len(dataset.map_images), len(dataset.query_images))
@@ -464,8 +479,12 @@ def evaluate_traverses(dataset, models, settings: EvaluationSettings, observatio
             full_inliers = np.full(len(dataset.query_images), -1, dtype=np.int64)
             full_inliers[good_q] = inliers
             inliers = full_inliers
+        if evidence is not None:
+            full_evidence = np.zeros(len(dataset.query_images))
+            full_evidence[good_q] = evidence
+            evidence = full_evidence
     s = traverse_metrics(loglik, gt, smoothing=config["fabmap"]["smoothing"],
-                         threshold=lc["threshold"], candidates=candidates)
+                         threshold=lc["threshold"], candidates=candidates, score_evidence=evidence)
     recall = recall_at_k(loglik[:, 1:], gt, settings.recall_at)
     median_ms = _median_ms(ms)
     metrics = {

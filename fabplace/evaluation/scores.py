@@ -160,6 +160,7 @@ def traverse_metrics(
     smoothing: float,
     threshold: float,
     candidates: np.ndarray | None = None,
+    score_evidence: np.ndarray | None = None,
 ) -> TraverseScores:
     """Accuracy, confidence and precision-recall for a query traverse.
 
@@ -175,6 +176,10 @@ def traverse_metrics(
     candidates : int ndarray of shape (n_query,), optional
         The detection of each query after geometric verification (-1 = every candidate
         rejected). Default: the most probable place, unverified.
+    score_evidence : float ndarray of shape (n_query,), optional
+        Added to each detection's ranking score (nats): the verified geometry's ``-ln NFA``
+        (:func:`fabplace.evaluation.runners.verify_traverse`), as the online detector's
+        ``geometric_evidence``. Default: the log-odds alone.
 
     Returns
     -------
@@ -201,6 +206,11 @@ def traverse_metrics(
     rest = lp.copy()
     rest[np.arange(n), 1 + safe] = -np.inf
     scores = np.where(ok, lp_det - logsumexp(rest, axis=1), -np.inf)
+    if score_evidence is not None:
+        ev = np.asarray(score_evidence, dtype=np.float64)
+        if ev.shape != (n,) or not np.isfinite(ev).all():
+            raise ValueError(f"score_evidence must be {n} finite numbers, got shape {ev.shape}")
+        scores = np.where(ok, scores + ev, -np.inf)
     correct = detection_correct(det, gt)
     n_pos = int(gt.any(axis=1).sum())
     curve = precision_recall(scores, correct, n_pos)
