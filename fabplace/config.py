@@ -143,6 +143,11 @@ SCHEMA: dict[str, Any] = {
         "weight": Option("float", None, "fusion weight (none = by protocol: 2 traverses, 0 loop closure)",
                          low=0.0, nullable=True),
         "similarity": Option("str", "sad", "descriptor similarity", choices=("sad", "correlation")),
+        # a change of heading rolls a 360-degree panorama's columns: compared at the best
+        # circular shift, its thumbnail keeps matching (fabplace.fusion "sad_circular")
+        "panorama": Option("str", "auto", "360-degree panoramas: thumbnails compared at their best "
+                           "circular column shift (auto: when the map's frames wrap around; traverses)",
+                           choices=("auto", "yes", "no")),
     },
     "sequence": {
         "length": Option("int", 0, "L, frames per sequence (0 = single-image matching); route data only",

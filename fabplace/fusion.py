@@ -19,9 +19,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from ._kernels.sequence import _abs_sums, _neg_normalized_sad, _neg_normalized_sad_serial
+from ._kernels.sequence import (
+    _abs_sums,
+    _neg_normalized_sad,
+    _neg_normalized_sad_circular,
+    _neg_normalized_sad_circular_serial,
+    _neg_normalized_sad_serial,
+)
 
-__all__ = ["SIMILARITIES", "SPREADS", "DescriptorMap", "fuse_descriptor_similarity", "similarity_matrix"]
+__all__ = ["MATRIX_SIMILARITIES", "SIMILARITIES", "SPREADS", "DescriptorMap", "fuse_descriptor_similarity", "similarity_matrix"]
 
 
 def _rows(x, name: str) -> np.ndarray:
@@ -35,23 +41,32 @@ def _rows(x, name: str) -> np.ndarray:
     return a
 
 
-#: Similarity measures between descriptors.
+#: Similarity measures between descriptors (:class:`DescriptorMap`, the online map, takes
+#: "sad" and "correlation").
 SIMILARITIES = ("sad", "correlation")
+#: ... and :func:`similarity_matrix` also "sad_circular" (360-degree panoramas).
+MATRIX_SIMILARITIES = ("sad", "sad_circular", "correlation")
 
 
-def similarity_matrix(queries, places, *, similarity: str = "sad") -> np.ndarray:
+def similarity_matrix(queries, places, *, similarity: str = "sad", width: int | None = None) -> np.ndarray:
     """Similarity of every query descriptor to every place descriptor.
 
     Parameters
     ----------
     queries : array-like, shape (n_query, D)
     places : array-like, shape (n_map, D)
-    similarity : {"sad", "correlation"}
+    similarity : {"sad", "sad_circular", "correlation"}
         ``"sad"``: SeqSLAM's sum of absolute differences, divided by the pair's mean
         absolute value, negated (in [-2, 0]). Plain SAD would make a flat reference (a dark
         or blank frame, all zeros after patch normalisation) close to every query; the
-        division makes it as far as can be. ``"correlation"``: the mean product, which is
-        the correlation for zero-mean, unit-variance vectors.
+        division makes it as far as can be. ``"sad_circular"``: the same at the best of the
+        ``width`` circular shifts of the query's columns (the descriptors are images of
+        ``width`` columns flattened row by row, e.g. thumbnails of 360-degree panoramas,
+        which a change of heading rolls); ``width`` times the work of ``"sad"``.
+        ``"correlation"``: the mean product, which is the correlation for zero-mean,
+        unit-variance vectors.
+    width : int, optional
+        Columns of the descriptor images; needed by ``"sad_circular"`` (and must divide D).
 
     Returns
     -------
@@ -60,14 +75,20 @@ def similarity_matrix(queries, places, *, similarity: str = "sad") -> np.ndarray
     """
     Q = _rows(queries, "queries")
     P = _rows(places, "places")
-    if similarity not in SIMILARITIES:
-        raise ValueError(f"similarity must be one of {SIMILARITIES}, got {similarity!r}")
+    if similarity not in MATRIX_SIMILARITIES:
+        raise ValueError(f"similarity must be one of {MATRIX_SIMILARITIES}, got {similarity!r}")
     if P.shape[0] and Q.shape[1] != P.shape[1]:
         raise ValueError(f"descriptor lengths differ: queries {Q.shape[1]}, places {P.shape[1]}")
-    return _similarity(Q, P, similarity)
+    if similarity == "sad_circular":
+        if isinstance(width, bool) or not isinstance(width, (int, np.integer)) or width < 1 \
+                or Q.shape[1] % int(width):
+            raise ValueError(f"sad_circular needs width, a column count dividing the descriptor "
+                             f"length {Q.shape[1]}; got {width!r}")
+    return _similarity(Q, P, similarity, width=None if width is None else int(width))
 
 
-def _similarity(Q: np.ndarray, P: np.ndarray, similarity: str, p_abs: np.ndarray | None = None) -> np.ndarray:
+def _similarity(Q: np.ndarray, P: np.ndarray, similarity: str, p_abs: np.ndarray | None = None,
+                width: int | None = None) -> np.ndarray:
     """:func:`similarity_matrix` on validated float64 arrays; ``p_abs`` = sum |P_j| if known."""
     if P.shape[0] == 0:  # an empty map (its length may be unknown yet: shape (0, 0))
         return np.zeros((Q.shape[0], 0))
@@ -78,8 +99,12 @@ def _similarity(Q: np.ndarray, P: np.ndarray, similarity: str, p_abs: np.ndarray
         Q, P = np.ascontiguousarray(Q), np.ascontiguousarray(P)
         if p_abs is None:
             p_abs = _abs_sums(P)
-        kernel = _neg_normalized_sad if Q.shape[0] >= 8 else _neg_normalized_sad_serial
-        kernel(Q, P, _abs_sums(Q), np.ascontiguousarray(p_abs), out)
+        if similarity == "sad_circular":
+            kernel = _neg_normalized_sad_circular if Q.shape[0] >= 8 else _neg_normalized_sad_circular_serial
+            kernel(Q, P, _abs_sums(Q), np.ascontiguousarray(p_abs), int(width), out)
+        else:
+            kernel = _neg_normalized_sad if Q.shape[0] >= 8 else _neg_normalized_sad_serial
+            kernel(Q, P, _abs_sums(Q), np.ascontiguousarray(p_abs), out)
     else:
         out[:] = 0.0
     return out

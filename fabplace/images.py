@@ -44,6 +44,10 @@ __all__ = [
     "as_image",
     "as_rgb",
     "to_grey",
+    "wrap_ratio",
+    "looks_panoramic",
+    "PANORAMA_MIN_ASPECT",
+    "PANORAMA_MAX_WRAP_RATIO",
 ]
 
 #: Default bound on the longer side of the working image, in pixels (``image.max_side``).
@@ -454,3 +458,73 @@ def to_grey(image) -> np.ndarray:
     if img.ndim == 2:
         return img
     return cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+
+
+#: A 360-degree panorama is at least this many times as wide as it is tall.
+PANORAMA_MIN_ASPECT = 2.0
+#: ... and its first and last columns differ at most this many times as much as two
+#: neighbouring columns do (median over images): the seam of a panorama is one more pair of
+#: neighbours, the borders of an ordinary frame are unrelated (ratio 4-7 on lip6-outdoor,
+#: corridor and nordland).
+PANORAMA_MAX_WRAP_RATIO = 2.0
+
+
+def wrap_ratio(image) -> float:
+    """How much a frame's first and last columns differ, against two neighbouring columns.
+
+    Parameters
+    ----------
+    image : ndarray
+        Grey or RGB image (see :func:`as_image`).
+
+    Returns
+    -------
+    float
+        mean |column 0 - column W-1| over the median of mean |column c - column c+1|; about 1
+        for a 360-degree panorama (its seam is one more pair of neighbours), several times
+        that for an ordinary frame. ``inf`` for a frame narrower than 3 columns or whose
+        columns are all equal (nothing to compare).
+    """
+    g = to_grey(image).astype(np.float64)
+    if g.shape[1] < 3:
+        return float("inf")
+    neighbours = float(np.median(np.abs(np.diff(g, axis=1)).mean(axis=0)))
+    if neighbours <= 0.0:
+        return float("inf")
+    return float(np.abs(g[:, 0] - g[:, -1]).mean() / neighbours)
+
+
+def looks_panoramic(images, *, n_sample: int = 16) -> tuple[bool, float]:
+    """Whether a set of frames are 360-degree panoramas (their columns wrap around).
+
+    Parameters
+    ----------
+    images : sequence of paths or arrays
+        Frames of one camera (e.g. a map's images); up to ``n_sample`` of them, evenly spaced,
+        are read.
+    n_sample : int, default 16
+
+    Returns
+    -------
+    panoramic : bool
+        Every sampled frame is at least :data:`PANORAMA_MIN_ASPECT` times as wide as tall and
+        the median :func:`wrap_ratio` is at most :data:`PANORAMA_MAX_WRAP_RATIO`.
+    median_wrap_ratio : float
+        ``nan`` when no frame could be read.
+    """
+    n = len(images)
+    if n == 0:
+        return False, float("nan")
+    ratios, wide = [], True
+    for i in np.unique(np.linspace(0, n - 1, min(int(n_sample), n)).astype(int)):
+        item = images[int(i)]
+        try:
+            img = read_image(item) if isinstance(item, (str, os.PathLike)) else as_image(item)
+        except (OSError, ValueError):  # an unreadable frame says nothing either way
+            continue
+        wide = wide and img.shape[1] >= PANORAMA_MIN_ASPECT * img.shape[0]
+        ratios.append(wrap_ratio(img))
+    if not ratios:
+        return False, float("nan")
+    med = float(np.median(ratios))
+    return bool(wide and med <= PANORAMA_MAX_WRAP_RATIO), med

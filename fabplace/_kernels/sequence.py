@@ -82,3 +82,40 @@ def _neg_normalized_sad_serial(Q, P, q_abs, p_abs, out):
     (on a loaded machine the pool's start-up cost 100x the work)."""
     for i in range(Q.shape[0]):
         _sad_row(Q[i], q_abs[i], P, p_abs, out[i])
+
+
+@jit
+def _sad_row_circular(q, mq, P, mp, width, out_row):
+    """:func:`_sad_row` at the best circular shift of ``q``'s columns: ``q`` and the rows of
+    ``P`` are images of ``width`` columns flattened row by row, and for each place the
+    smallest SAD over the ``width`` shifts counts (a 360-degree panorama turned by a yaw is
+    the same panorama with its columns rolled). Shift 0 is :func:`_sad_row`'s sum exactly."""
+    n_rows = q.shape[0] // width
+    for j in range(P.shape[0]):
+        best = np.inf
+        for s in range(width):
+            t = 0.0
+            for r in range(n_rows):
+                base = r * width
+                for c in range(width):
+                    cq = c + s
+                    if cq >= width:
+                        cq -= width
+                    t += abs(q[base + cq] - P[j, base + c])
+            if t < best:
+                best = t
+        den = 0.5 * (mq + mp[j])
+        out_row[j] = -best / den if den > 0.0 else -2.0
+
+
+@jit(parallel=True)
+def _neg_normalized_sad_circular(Q, P, q_abs, p_abs, width, out):
+    """:func:`_neg_normalized_sad` at the best circular column shift of each pair."""
+    for i in numba.prange(Q.shape[0]):
+        _sad_row_circular(Q[i], q_abs[i], P, p_abs, width, out[i])
+
+
+@jit
+def _neg_normalized_sad_circular_serial(Q, P, q_abs, p_abs, width, out):
+    for i in range(Q.shape[0]):
+        _sad_row_circular(Q[i], q_abs[i], P, p_abs, width, out[i])

@@ -522,6 +522,7 @@ def rescore_traverse(
     *,
     map_descriptors: np.ndarray | None = None,
     query_descriptors: np.ndarray | None = None,
+    circular_width: int | None = None,
 ) -> np.ndarray:
     """Add descriptor evidence and sequence matching to a traverse's FAB-MAP log-likelihoods.
 
@@ -537,6 +538,10 @@ def rescore_traverse(
         Uses the ``descriptor`` and ``sequence`` sections.
     map_descriptors, query_descriptors : ndarray of shape (n, D), optional
         Needed when the descriptor is fused.
+    circular_width : int, optional
+        The descriptors are images of this many columns (thumbnails of 360-degree
+        panoramas): with the "sad" similarity, compare them at their best circular column
+        shift (:func:`fabplace.fusion.similarity_matrix`'s ``"sad_circular"``).
 
     Returns
     -------
@@ -551,7 +556,10 @@ def rescore_traverse(
     if w > 0:
         if map_descriptors is None or query_descriptors is None:
             raise ValueError("descriptor fusion needs the map's and the queries' descriptors")
-        sim = similarity_matrix(query_descriptors, map_descriptors, similarity=d["similarity"])
+        circular = circular_width is not None and d["similarity"] == "sad"
+        sim = similarity_matrix(query_descriptors, map_descriptors,
+                                similarity="sad_circular" if circular else d["similarity"],
+                                width=circular_width if circular else None)
         ll = fuse_descriptor_similarity(ll, sim, w)
     seq = config["sequence"]
     if int(seq["length"]) > 0:

@@ -24,7 +24,7 @@ import numpy as np
 from ..encoder import EncodedImages
 from ..frame_datasets import frame_timestamps
 from ..geometry import verify_candidates
-from ..images import DEFAULT_MAX_SIDE, check_max_side, read_image_info
+from ..images import DEFAULT_MAX_SIDE, check_max_side, looks_panoramic, read_image_info
 from ..posterior import top_k
 from .metrics import PRCurve, dilate_ground_truth, recall_at_k
 from .protocol import (
@@ -195,6 +195,43 @@ def extraction_report(encoder, images, features, batch: EncodedImages | None = N
         out["n_downscaled"] = batch.n_downscaled
         out["largest_stored_side"] = int(max(max(i.original_shape) for i in infos))
     return out
+
+
+def panorama_report(setting: str, descriptor, map_images) -> dict:
+    """Whether a traverse's thumbnails are compared as 360-degree panoramas, and why.
+
+    Parameters
+    ----------
+    setting : {"auto", "yes", "no"}
+        ``descriptor.panorama``: "auto" reads the map's frames
+        (:func:`fabplace.images.looks_panoramic`).
+    descriptor : object with ``get_params()`` and ``output_length(image_shape)``, or None
+        The fused descriptor; only an image-shaped one (width x height values, the
+        thumbnail) can be compared at a circular shift.
+    map_images : sequence of paths or arrays
+
+    Returns
+    -------
+    dict
+        ``setting``, ``detected`` (None unless "auto" looked), ``median_wrap_ratio``,
+        ``circular`` (the fused thumbnail is compared at its best circular column shift)
+        and ``width`` (its columns, or None); it goes into ``metrics.json``.
+    """
+    params = descriptor.get_params() if descriptor is not None else {}
+    width, height = params.get("width"), params.get("height")
+    image_shaped = False
+    if width and height and callable(getattr(descriptor, "output_length", None)):
+        # a descriptor of width x height values whatever the image: a (patch-normalised) thumbnail
+        image_shaped = descriptor.output_length((4 * int(height), 4 * int(width))) == width * height
+    detected, ratio = None, None
+    if setting == "auto" and image_shaped:
+        detected, ratio = looks_panoramic(map_images)
+        logger.info("map frames %s 360-degree panoramas (median wrap ratio %.2f)",
+                    "look like" if detected else "are not", ratio)
+    circular = image_shaped and (setting == "yes" or bool(detected))
+    return {"setting": setting, "detected": detected,
+            "median_wrap_ratio": None if ratio is None or not math.isfinite(ratio) else ratio,
+            "circular": bool(circular), "width": int(width) if image_shaped else None}
 
 
 def verify_traverse(log_likelihood: np.ndarray, query_features, map_features, loop_closure: dict,
@@ -462,7 +499,10 @@ def evaluate_traverses(dataset, models, settings: EvaluationSettings, observatio
         qdesc = compute_descriptors(settings.descriptor, [dataset.query_images[i] for i in good_q],
                                     progress=settings.progress, desc="descriptors (queries)",
                                     max_side=settings.max_side)
-    loglik = rescore_traverse(loglik, config, map_descriptors=mdesc, query_descriptors=qdesc)
+    panorama = panorama_report(config["descriptor"].get("panorama", "auto"), settings.descriptor,
+                               [dataset.map_images[i] for i in good_m])
+    loglik = rescore_traverse(loglik, config, map_descriptors=mdesc, query_descriptors=qdesc,
+                              circular_width=panorama["width"] if panorama["circular"] else None)
     tol = settings.tolerance
     gt = dilate_ground_truth(dataset.ground_truth, tol) if tol else np.asarray(dataset.ground_truth, dtype=bool)
     candidates = inliers = evidence = None
@@ -494,6 +534,7 @@ def evaluate_traverses(dataset, models, settings: EvaluationSettings, observatio
         "median_ms_per_query": median_ms,
         "median_ms_encode_per_image": enc_ms,
         "extraction": extraction_report(settings.encoder, dataset.map_images, mfeats, mbatch),
+        "panorama": panorama,
     }
     rows = [{"dataset": dataset.name, "method": settings.method, "tolerance": tol, **s.figures,
              **{f"recall_at_{k}": v for k, v in recall.items() if k != 1},
