@@ -203,7 +203,7 @@ def main():
                 "postings_visited_per_query": float(np.mean(visited)),
                 "postings_bytes_per_place": f2.postings_nbytes / n,
                 "postings_used_bytes_per_place": 4 * f2.postings_nnz / n,
-                "pruned_bitmap_bytes_per_place": f2._index._bm.nbytes / n,
+                "pruning_bytes_per_place": f2.pruning_nbytes / n,
                 "top1_is_source_place": hits / len(src),
                 "pruned_equals_exhaustive": bool(same),
                 "pruned_places_scored": float(np.median([r.stats["places_scored"]

@@ -970,6 +970,16 @@ class FabMap2(PlaceMap):
         ix = self._index
         return int(ix.pool.nbytes + ix.start.nbytes + ix.cap.nbytes + ix.count.nbytes)
 
+    @property
+    def pruning_nbytes(self) -> int:
+        """Bytes the pruned top-k search (:meth:`search_pruned`) holds beside the postings:
+        the common lists' membership bitmaps (n / 8 bytes per list holding >= n / 32
+        places, built at the first pruned query), the per-block score bounds, the one-byte
+        default codes and the window scratch. 0 before any pruned query but the bounds."""
+        ix = self._index
+        return int(ix._bm.nbytes + ix.blockmax.nbytes + ix.dcode.nbytes + ix._accw.nbytes
+                   + ix._candw.nbytes)
+
     def compact(self) -> None:
         """Repack the postings (slack of 25% per word, abandoned segments freed)."""
         self._index._compact()

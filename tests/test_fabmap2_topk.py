@@ -704,3 +704,22 @@ def test_negative_lists_tighten_many_word_queries():
                 assert_same_top_k(fm, z, 10)
                 scored[neg_div].append(fm.search_pruned(z, 10).stats["places_scored"])
     assert np.median(scored[16]) < np.median(scored[10**9])
+
+
+def test_pruning_memory_is_reported_and_bounded():
+    """pruning_nbytes counts the bitmaps the first pruned query builds: at most one bit per
+    place for each of the <= 32 lists holding >= n / 32 places (plus row and column slack of
+    the doubling growth), beside the per-place bounds, codes and the window scratch."""
+    V, n = 300, 5_000
+    fm, Z, rng = _map(3, V, n, zipf=True)
+    before = fm.pruning_nbytes
+    assert before == fm._index.blockmax.nbytes + fm._index.dcode.nbytes + fm._index._accw.nbytes \
+        + fm._index._candw.nbytes  # no bitmap yet
+    common = int((Z.sum(axis=0) >= n / 32).sum())
+    assert common > 0
+    for _ in range(5):
+        fm.search_pruned(_query(Z, rng, V), 10)
+    bitmaps = fm.pruning_nbytes - (fm._index.blockmax.nbytes + fm._index.dcode.nbytes
+                                   + fm._index._accw.nbytes + fm._index._candw.nbytes)
+    assert 0 < bitmaps <= 2 * common * 2 * (n // 8 + 8)
+    assert fm.pruning_nbytes > before
