@@ -121,6 +121,10 @@ SCHEMA: dict[str, Any] = {
         # alone put weakly verified false closures above strongly verified true ones
         "geometric_evidence": Option("bool", True, "rank verified detections by appearance log-odds "
                                      "+ the geometry's -ln(number of false alarms)"),
+        # FabMap2 at scale: exact top-k and decision by dynamic pruning, the normaliser bounded
+        # (online runs only: evaluation needs every place's posterior)
+        "pruned_search": Option("bool", False, "fabmap2: candidates by the pruned exact top-k search "
+                                "(sublinear; probabilities at the normaliser's bound; fabplace run only)"),
         "ratio": _prob(0.8, "Lowe ratio of the feature matches", low_open=True),
         "verify_top_k": Option("int", 5, "candidates verified per frame", low=1),
         # True: RANSAC only for candidates already above the threshold (same accepted

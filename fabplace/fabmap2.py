@@ -815,6 +815,9 @@ class PrunedSearch:
         membership bits read in the common lists' bitmaps instead of their postings),
         ``postings_visited`` and ``postings_skipped``; ``refined`` (the tighter normaliser
         bound was computed) and ``fell_back``.
+    new_place_score : float
+        The new place's score on the same scale as ``scores`` (its posterior is
+        ``exp(new_place_score - log_normaliser)``); nan when not given.
     """
 
     places: np.ndarray
@@ -824,6 +827,7 @@ class PrunedSearch:
     accepted: bool | None
     fell_back: bool
     stats: dict = field(default_factory=dict)
+    new_place_score: float = float("nan")
 
 
 class FabMap2(PlaceMap):
@@ -1416,7 +1420,7 @@ class FabMap2(PlaceMap):
         stats = {**stats, "refined": refined, "fell_back": fell_back}
         self.last_query_stats_ = {"postings_visited": stats["postings_visited"],
                                   "places_touched": stats["places_scored"], **stats}
-        return PrunedSearch(ids, scores, (lo, hi), post, accepted, fell_back, stats)
+        return PrunedSearch(ids, scores, (lo, hi), post, accepted, fell_back, stats, new)
 
     def search(self, z, k):
         """:meth:`top_k` and :meth:`log_normaliser` of one query from a single index pass.

@@ -70,7 +70,7 @@ _STATE_PARAMS = (
     "lazy_verification", "consistency", "consistency_tolerance", "motion_model", "p_new_place",
     "motion_bias", "random_state", "descriptor_weight", "similarity", "sequence_length",
     "sequence_temperature", "sequence_contrast_window", "sequence_contrast", "max_false_alarms",
-    "geometric_evidence",
+    "geometric_evidence", "pruned_search",
 )
 
 
@@ -156,6 +156,17 @@ class LoopClosureDetector:
         FAB-MAP's posterior saturates near 1 for hundreds of frames, and among those a false
         closure with a weak geometry outranked true ones with strong geometry. False: the
         appearance log-odds alone (fabplace before 2026-12-21).
+    pruned_search : bool, default False
+        FabMap2 only: find the candidates by :meth:`FabMap2.search_pruned
+        <fabplace.fabmap2.FabMap2.search_pruned>` (exact top-k by dynamic pruning, the
+        normaliser bounded) instead of scoring every place: sublinear in the map's size
+        (1M places: ~2.6 ms instead of ~18 ms). The candidates, their order and the
+        acceptance are exactly those of the exhaustive search; ``probability``,
+        ``new_place_probability`` and ``log_odds`` are computed at the upper bound of the
+        normaliser (so ``probability`` is a lower bound, exact when the bounds had to be
+        closed), and ``log_posterior`` is None. Not with a descriptor, a sequence or the
+        motion prior (they need every place's score). Pays from ~100k places; below that
+        the exhaustive fused step is as fast.
     ratio : float, default 0.8
         Lowe ratio for descriptor matching.
     verify_top_k : int, default 5
@@ -235,6 +246,7 @@ class LoopClosureDetector:
         sequence_contrast: str = "blend",
         max_false_alarms: float | None = None,
         geometric_evidence: bool = True,
+        pruned_search: bool = False,
         verification_store: VerificationStore | None = None,
     ):
         from .fusion import DescriptorMap
@@ -259,6 +271,7 @@ class LoopClosureDetector:
         if self.max_false_alarms is not None and not (0.0 < self.max_false_alarms < float("inf")):
             raise ValueError(f"max_false_alarms must be a finite number > 0 or None; got {max_false_alarms}")
         self.geometric_evidence = bool(geometric_evidence)
+        self.pruned_search = bool(pruned_search)
         self.ratio = float(ratio)
         if int(verify_top_k) < 1:
             raise ValueError(f"verify_top_k must be >= 1, got {verify_top_k}")
@@ -287,6 +300,14 @@ class LoopClosureDetector:
                             contrast=sequence_contrast)
             if self.sequence_length > 0 else None
         )
+        if self.pruned_search:
+            why = ("a map without search_pruned (FabMap2 only)" if not hasattr(fabmap, "search_pruned")
+                   else "descriptor_weight > 0" if self._descriptors is not None
+                   else "sequence_length > 0" if self._sequence is not None
+                   else "motion_model" if self.motion_model else None)
+            if why:
+                raise ValueError(f"pruned_search needs every place's score with {why}; "
+                                 f"turn one of them off")
         if verification_store is not None:
             if not isinstance(verification_store, VerificationStore):
                 raise TypeError(f"verification_store must be a VerificationStore, got "
@@ -476,7 +497,11 @@ class LoopClosureDetector:
         n_places = self.fabmap.n_places
         t0 = time.perf_counter()
         fused = getattr(self.fabmap, "match_trusted", None)
-        if fused is not None and self._descriptors is None and self._sequence is None \
+        pruned = None
+        if self.pruned_search and n_places > 0:
+            pruned = self._pruned_candidates(obs, n_places)
+            log_post = probs = None
+        elif fused is not None and self._descriptors is None and self._sequence is None \
                 and not (self.motion_model and n_places > 0):
             # the map scores and normalises in one step (FabMap2), with place_match's bits
             loglik, log_post, probs = fused(obs)
@@ -497,7 +522,9 @@ class LoopClosureDetector:
             match = place_match(loglik, log_prior, smoothing=self.fabmap.smoothing)
             log_post, probs = match.log_posterior, match.posterior
         self._prev_log_post = log_post
-        if n_places > 0:
+        if pruned is not None:
+            best = int(pruned.places[0])
+        elif n_places > 0:
             best = int(log_post[1:].argmax())  # the method: no np.argmax wrapper per frame
         else:
             best = -1
@@ -507,10 +534,15 @@ class LoopClosureDetector:
         verified = True
         if best >= 0 and self.geometric_verification:
             # try the most probable places in turn; the first that passes is the candidate
-            order = top_k(log_post[1:], self.verify_top_k)
-            if self.lazy_verification:
-                # only a candidate at or above the threshold can be accepted
-                order = order[probs[1 + order] >= self.threshold]
+            if pruned is not None:
+                order = pruned.places[: self.verify_top_k]
+                if self.lazy_verification:  # only the top place can reach the threshold
+                    order = order[:1] if pruned.accepted else order[:0]
+            else:
+                order = top_k(log_post[1:], self.verify_top_k)
+                if self.lazy_verification:
+                    # only a candidate at or above the threshold can be accepted
+                    order = order[probs[1 + order] >= self.threshold]
             place, geometric = verify_candidates(
                 features, order, self.verification_store.get, ratio=self.ratio,
                 min_inliers=self.min_inliers, random_state=self.random_state,
@@ -521,7 +553,10 @@ class LoopClosureDetector:
                 best = place
             elif geometric is not None:  # none passed: report the most probable one's check
                 best = int(order[0])
-        if best >= 0:
+        if best >= 0 and pruned is not None:
+            prob, log_odds = self._pruned_probability(pruned, best, n_places)
+            best_frame = self._place_first_frame[best]
+        elif best >= 0:
             # against every hypothesis but the best (logsumexp_rows of them, the same bits)
             log_odds = float(log_post[1 + best] - logsumexp_except(log_post, 1 + best)) \
                 if log_post.size > 1 else np.inf
@@ -533,7 +568,10 @@ class LoopClosureDetector:
         if verified and geometric is not None and self.geometric_evidence \
                 and math.isfinite(geometric.log10_nfa):
             score = score - geometric.log10_nfa * _LN10  # + ln(1 / NFA), in nats like log_odds
-        detection = bool(best >= 0 and prob >= self.threshold and score > -np.inf)
+        if pruned is not None:  # the exact decision (the reported probability is a bound)
+            detection = bool(best == int(pruned.places[0]) and pruned.accepted and score > -np.inf)
+        else:
+            detection = bool(best >= 0 and prob >= self.threshold and score > -np.inf)
         consistent = None
         accepted = detection
         if self.consistency > 1:
@@ -555,10 +593,41 @@ class LoopClosureDetector:
         self._n_frames += 1
         return LoopClosureResult(
             frame=int(frame_id), best_place=best, best_frame=int(best_frame), probability=prob,
-            new_place_probability=float(probs[0]), log_odds=float(log_odds), score=float(score),
+            new_place_probability=float(probs[0]) if pruned is None else self._pruned_new_place(pruned, n_places),
+            log_odds=float(log_odds), score=float(score),
             accepted=accepted, n_places=n_places, geometric=geometric, consistent=consistent,
             inference_ms=inference_ms, log_posterior=log_post,
         )
+
+    # ----------------------------------------------------------------------------------
+    # pruned search (FabMap2 at scale)
+    def _smoothing(self) -> float:
+        return float(self.fabmap.smoothing)
+
+    def _pruned_candidates(self, obs, n_places):
+        """:meth:`FabMap2.search_pruned` for the verification candidates, deciding the
+        smoothed-posterior threshold exactly: smoothed = p s + (1 - s) / n_hyp >= t is
+        p >= (t - (1 - s) / n_hyp) / s."""
+        s = self._smoothing()
+        k = self.verify_top_k if self.geometric_verification else 1
+        t = (self.threshold - (1.0 - s) / (n_places + 1)) / s if s > 0 else self.threshold
+        return self.fabmap.search_pruned(obs, k, threshold=min(max(t, 1e-300), 1.0))
+
+    def _pruned_probability(self, pruned, place, n_places):
+        """(smoothed probability, log-odds) of a candidate at the normaliser's upper bound."""
+        where = np.flatnonzero(pruned.places == place)
+        score = float(pruned.scores[where[0]])
+        hi = float(pruned.log_normaliser[1])
+        p = math.exp(min(score - hi, 0.0))
+        s = self._smoothing()
+        gap = hi - score  # log(normaliser / this place's mass) >= 0
+        log_odds = -math.log(math.expm1(gap)) if gap > 0 else np.inf
+        return p * s + (1.0 - s) / (n_places + 1), float(log_odds)
+
+    def _pruned_new_place(self, pruned, n_places):
+        s = self._smoothing()
+        p = math.exp(min(float(pruned.new_place_score) - float(pruned.log_normaliser[1]), 0.0))
+        return float(p * s + (1.0 - s) / (n_places + 1))
 
     # ----------------------------------------------------------------------------------
     # state export / import (checkpoints of long runs)

@@ -123,6 +123,7 @@ def build_detector(fabmap: FabMap, config: dict, *, verification_store=None) -> 
         min_inliers=lc["min_inliers"],
         max_false_alarms=lc.get("max_false_alarms"),
         geometric_evidence=lc.get("geometric_evidence", True),
+        pruned_search=lc.get("pruned_search", False),
         ratio=lc["ratio"],
         verify_top_k=lc["verify_top_k"],
         lazy_verification=lc.get("lazy_verification", False),

@@ -21,6 +21,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from ..config import ConfigError
 from ..encoder import EncodedImages
 from ..frame_datasets import frame_timestamps
 from ..geometry import verify_candidates
@@ -341,6 +342,9 @@ def evaluate_sequence(dataset, models, settings: EvaluationSettings, observation
         Scored with the tolerance (``tolerant``) and strictly (tolerance 0).
     """
     config, lc = settings.config, settings.config["loop_closure"]
+    if lc.get("pruned_search"):
+        raise ConfigError("loop_closure.pruned_search gives no full posterior, which evaluation "
+                          "needs (top-1, confidence, the posterior matrix); use it with fabplace run")
     images = dataset.map_images
     batch = None
     if observations is None:
