@@ -301,13 +301,15 @@ class LoopClosureDetector:
             if self.sequence_length > 0 else None
         )
         if self.pruned_search:
-            why = ("a map without search_pruned (FabMap2 only)" if not hasattr(fabmap, "search_pruned")
-                   else "descriptor_weight > 0" if self._descriptors is not None
+            if not hasattr(fabmap, "search_pruned"):
+                raise ValueError(f"pruned_search works with a FabMap2 map only (--variant fabmap2); "
+                                 f"this one is {type(fabmap).__name__}")
+            why = ("descriptor_weight > 0" if self._descriptors is not None
                    else "sequence_length > 0" if self._sequence is not None
                    else "motion_model" if self.motion_model else None)
             if why:
-                raise ValueError(f"pruned_search needs every place's score with {why}; "
-                                 f"turn one of them off")
+                raise ValueError(f"pruned_search cannot be combined with {why}, which needs every "
+                                 f"place's score; turn one of them off")
         if verification_store is not None:
             if not isinstance(verification_store, VerificationStore):
                 raise TypeError(f"verification_store must be a VerificationStore, got "
