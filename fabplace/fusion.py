@@ -62,7 +62,8 @@ def similarity_matrix(queries, places, *, similarity: str = "sad", width: int | 
         division makes it as far as can be. ``"sad_circular"``: the same at the best of the
         ``width`` circular shifts of the query's columns (the descriptors are images of
         ``width`` columns flattened row by row, e.g. thumbnails of 360-degree panoramas,
-        which a change of heading rolls); ``width`` times the work of ``"sad"``.
+        which a change of heading rolls); ``width`` times the arithmetic of ``"sad"``, about 9x
+        its time (all shifts of a column in one vectorised loop).
         ``"correlation"``: the mean product, which is the correlation for zero-mean,
         unit-variance vectors.
     width : int, optional

@@ -54,6 +54,16 @@ def test_circular_sad_equals_the_minimum_over_rolls(seed, width, n_rows, n_q):
                                rtol=1e-12, atol=1e-12)
 
 
+def test_circular_sad_over_several_blocks_of_places():
+    """More places than one block of running sums (256): every block is scored."""
+    rng = np.random.default_rng(7)
+    P = rng.integers(-3, 4, (600, 3 * 5)).astype(np.float64)
+    Q = np.roll(P[[5, 300, 599]].reshape(3, 3, 5), 2, axis=2).reshape(3, -1)
+    got = similarity_matrix(Q, P, similarity="sad_circular", width=5)
+    np.testing.assert_allclose(got, _reference_sad_circular(Q, P, 5), rtol=1e-12, atol=1e-12)
+    assert np.all(got[[0, 1, 2], [5, 300, 599]] == 0.0)  # a turned copy is at distance 0
+
+
 @pytest.mark.parametrize("width", [None, 0, 5, True, 2.5])
 def test_circular_sad_needs_a_width_that_divides_the_length(width):
     with pytest.raises(ValueError, match="width") as err:

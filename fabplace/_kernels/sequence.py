@@ -84,28 +84,49 @@ def _neg_normalized_sad_serial(Q, P, q_abs, p_abs, out):
         _sad_row(Q[i], q_abs[i], P, p_abs, out[i])
 
 
+_CIRCULAR_BLOCK = 256  # places per block of running sums
+
+
 @jit
 def _sad_row_circular(q, mq, P, mp, width, out_row):
     """:func:`_sad_row` at the best circular shift of ``q``'s columns: ``q`` and the rows of
     ``P`` are images of ``width`` columns flattened row by row, and for each place the
     smallest SAD over the ``width`` shifts counts (a 360-degree panorama turned by a yaw is
-    the same panorama with its columns rolled). Shift 0 is :func:`_sad_row`'s sum exactly."""
+    the same panorama with its columns rolled).
+
+    Shift s compares column (c + s) mod width of ``q`` with column c of the place. Each image
+    row of ``q`` is written out twice in a row (``q2``), so column c of the place meets
+    ``q2[c : c + width]`` for all shifts at once: the innermost loop runs over the shifts,
+    with one running sum per shift (independent, so it vectorises), and each sum adds its
+    terms in the order of :func:`_sad_row` (shift 0 is its sum, bit for bit).
+    """
     n_rows = q.shape[0] // width
-    for j in range(P.shape[0]):
-        best = np.inf
-        for s in range(width):
-            t = 0.0
-            for r in range(n_rows):
-                base = r * width
+    q2 = np.empty((n_rows, 2 * width))
+    for r in range(n_rows):
+        for c in range(width):
+            q2[r, c] = q[r * width + c]
+            q2[r, width + c] = q[r * width + c]
+    # the places in blocks: the running sums take block x width floats, whatever the map size
+    acc = np.empty((_CIRCULAR_BLOCK, width))
+    for j0 in range(0, P.shape[0], _CIRCULAR_BLOCK):
+        j1 = min(j0 + _CIRCULAR_BLOCK, P.shape[0])
+        acc[:] = 0.0
+        for r in range(n_rows):
+            base = r * width
+            qr = q2[r]
+            for j in range(j0, j1):
+                a = acc[j - j0]
                 for c in range(width):
-                    cq = c + s
-                    if cq >= width:
-                        cq -= width
-                    t += abs(q[base + cq] - P[j, base + c])
-            if t < best:
-                best = t
-        den = 0.5 * (mq + mp[j])
-        out_row[j] = -best / den if den > 0.0 else -2.0
+                    pc = P[j, base + c]
+                    for sh in range(width):
+                        a[sh] += abs(qr[c + sh] - pc)
+        for j in range(j0, j1):
+            best = np.inf
+            for sh in range(width):
+                if acc[j - j0, sh] < best:
+                    best = acc[j - j0, sh]
+            den = 0.5 * (mq + mp[j])
+            out_row[j] = -best / den if den > 0.0 else -2.0
 
 
 @jit(parallel=True)
