@@ -154,3 +154,20 @@ def test_evaluate_detects_panoramas_and_says_so(tmp_path):
     assert main(["evaluate", str(flat), "--out", str(out), "--no-plots", "-q"]) == 0
     p = json.loads((out / "metrics.json").read_text())["panorama"]
     assert p["detected"] is False and p["circular"] is False
+
+
+def test_panorama_report_only_applies_to_image_shaped_descriptors():
+    from fabplace.descriptors import make_descriptor
+    from fabplace.evaluation.runners import panorama_report
+
+    panos = [_periodic_texture(64, 256, s) for s in range(4)]
+    thumb = make_descriptor("thumbnail")
+    assert panorama_report("auto", thumb, panos) == {
+        "setting": "auto", "detected": True, "median_wrap_ratio": pytest.approx(looks_panoramic(panos)[1]),
+        "circular": True, "width": 64}
+    assert panorama_report("no", thumb, panos)["circular"] is False
+    # a descriptor that is not an image (gist) or none at all: nothing to roll, whatever the setting
+    for desc in (make_descriptor("gist"), None):
+        for setting in ("auto", "yes"):
+            r = panorama_report(setting, desc, panos)
+            assert r["circular"] is False and r["width"] is None and r["detected"] is None
