@@ -43,6 +43,13 @@ The load average goes into ``meta``. ``--before FILE`` stores the figures under 
 ``sequence`` time to openFABMAP's 0.135 ms (issue 12; measured on this machine earlier):
 
     FABPLACE_NUM_THREADS=1 python benchmarks/bench_fabmap2_online.py [--json OUT] [--quick]
+        [--openfabmap-src DIR]
+
+With ``--openfabmap-src DIR`` (a checkout of openFABMAP; g++ and libopencv-core-dev), openFABMAP's
+FAB-MAP 2.0 is built (``-O3``) and timed on the same tree, training and frames before and after
+fabplace's FabMap2 rounds (``openfabmap_baseline.py``); its per-frame best place and posteriors
+are checked against fabplace's, and ``*_vs_openfabmap_same_run`` are the ratios to it. Without
+it, the ratios use the stored 0.135 ms measured in an earlier session.
 """
 import argparse
 import json
@@ -300,6 +307,10 @@ def main():
     ap.add_argument("--json", help="write the figures under 'after'")
     ap.add_argument("--before", help="write the figures under 'before'")
     ap.add_argument("--quick", action="store_true", help="500 frames, 1 repeat, no FabMap 1.0")
+    ap.add_argument("--openfabmap-src", metavar="DIR",
+                    help="a checkout of openFABMAP (github.com/arrenglover/openfabmap): build its FAB-MAP "
+                         "2.0 with g++ -O3 and time it on the same inputs in this run "
+                         "(needs libopencv-core-dev); default: the stored figure, %s ms" % OPENFABMAP_MS)
     args = ap.parse_args()
     numba.set_num_threads(1)
     if args.quick:
@@ -315,14 +326,43 @@ def main():
             run_map(new_map(cls, tree, X[:20], npl), Z[:20])
             if cls is FabMap2:
                 run_step_kernel(new_map(cls, tree, X[:20], npl), Z[:20])
+    ofm = None
+    if args.openfabmap_src:
+        import tempfile
+
+        import openfabmap_baseline as ob
+
+        workdir = Path(tempfile.mkdtemp(prefix="fabplace_ofm_"))
+        ofm = {"binary": ob.build(Path(args.openfabmap_src), workdir), "dir": workdir,
+               "inputs": ob.write_inputs(workdir, tree, Z, X), "module": ob}
     rows = []
     cases = [(FabMap2, "sampled"), (FabMap2, "mean_field")]
     if not args.quick:
         cases.append((FabMap, "sampled"))
     for cls, npl in cases:
         reps = 1 if cls is FabMap else args.repeats
+        ofm_ms = []
+        # openFABMAP before and after ours, same inputs (its FabMap2 takes the sampled new place only)
+        if ofm is not None and cls is FabMap2 and npl == "sampled":
+            dump = ofm["dir"] / f"dump_{npl}.txt"
+            kw = dict(p_obs_given_exists=new_map(cls, tree, X, npl).p_obs_given_exists,
+                      p_obs_given_absent=0.0, repeats=reps, sampled=npl == "sampled")
+            ofm_ms += ofm["module"].run(ofm["binary"], ofm["inputs"], dump=dump, **kw)
         r = {"map": cls.__name__, "new_place": npl, **measure(cls, tree, Z, X, npl, reps)}
         r["sequence_vs_openfabmap"] = r["sequence_ms"] / OPENFABMAP_MS
+        if ofm_ms:
+            ofm_ms += ofm["module"].run(ofm["binary"], ofm["inputs"], **kw)
+            same = ofm["module"].agreement(dump, compare_sequence(new_map(cls, tree, X, npl), Z).log_likelihood,
+                                           smoothing=new_map(cls, tree, X, npl).smoothing)
+            r["openfabmap_same_run_ms"] = statistics.median(ofm_ms)
+            r["openfabmap_same_run_all_ms"] = ofm_ms
+            r["sequence_vs_openfabmap_same_run"] = r["sequence_ms"] / r["openfabmap_same_run_ms"]
+            r["detector_vs_openfabmap_same_run"] = r["detector_ms"] / r["openfabmap_same_run_ms"]
+            r.update({f"openfabmap_{k}": v for k, v in same.items()})
+            print(f"openFABMAP {npl}: {r['openfabmap_same_run_ms']:.4f} ms per frame in this run "
+                  f"(runs {', '.join(f'{v:.4f}' for v in ofm_ms)}); best place agrees on "
+                  f"{100 * same['best_place_agreement']:.1f} % of frames, posteriors to "
+                  f"{same['max_abs_posterior_difference']:.1e}", flush=True)
         rows.append(r)
         print(f"{cls.__name__:7s} {npl:10s} per frame: sequence {r['sequence_ms']:.4f} ms "
               f"(compare {r['sequence_compare_ms']:.4f} + add {r['sequence_add_ms']:.4f}; kernel "
@@ -338,6 +378,7 @@ def main():
     meta = {"python": platform.python_version(), "machine": platform.machine(),
             "numba_threads": 1, "frames": args.frames, "training": args.training,
             "repeats": args.repeats, "n_words": V, "openfabmap_ms": OPENFABMAP_MS,
+            "openfabmap_same_run": bool(ofm), "openfabmap_build": "g++ -O3 -std=c++14" if ofm else None,
             "p_obs_given_absent": 0.0, "time": time.strftime("%Y-%m-%d %H:%M:%S"),
             "load_average": list(os.getloadavg()) if hasattr(os, "getloadavg") else None}
     for key, dest in (("before", args.before), ("after", args.json)):
