@@ -7,6 +7,7 @@ posterior, the acceptance and ``log_odds`` stay what they were.
 """
 import math
 from importlib import resources
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -111,3 +112,23 @@ def test_traverse_evidence_of_the_wrong_shape_is_refused(bad):
     with pytest.raises(ValueError, match="score_evidence") as err:
         traverse_metrics(ll, gt, smoothing=0.99, threshold=0.5, candidates=best, score_evidence=bad)
     assert "\n" not in str(err.value)
+
+
+def test_detections_csv_shows_the_evidence_added_to_each_score(tmp_path):
+    import csv
+
+    from fabplace.cli import main
+
+    demo = Path(str(resources.files("fabplace") / "data" / "demo"))
+    out_on, out_off = tmp_path / "on", tmp_path / "off"
+    assert main(["evaluate", str(demo), "--out", str(out_on), "-q", "--no-plots", "--set", "loop_closure.window=5"]) == 0
+    assert main(["evaluate", str(demo), "--out", str(out_off), "-q", "--no-plots", "--set", "loop_closure.window=5",
+                 "--set", "loop_closure.geometric_evidence=false"]) == 0
+    on = list(csv.DictReader((out_on / "detections.csv").open()))
+    off = list(csv.DictReader((out_off / "detections.csv").open()))
+    with_evidence = [r for r in on if r["geometric_evidence"] != ""]
+    assert len(with_evidence) >= 10
+    for r in with_evidence:
+        assert float(r["score"]) == pytest.approx(float(r["log_odds"]) + float(r["geometric_evidence"]), rel=1e-9)
+    assert all(r["geometric_evidence"] == "" for r in off)
+    assert [r["accepted"] for r in on] == [r["accepted"] for r in off]

@@ -198,6 +198,14 @@ def extraction_report(encoder, images, features, batch: EncodedImages | None = N
     return out
 
 
+def _evidence_column(check, enabled: bool):
+    """detections.csv's ``geometric_evidence``: the nats ln(1 / NFA) the verified geometry
+    added to the ranking score (``loop_closure.geometric_evidence``), empty when none did."""
+    if not enabled or check is None or not check.accepted or not math.isfinite(check.log10_nfa):
+        return ""
+    return -check.log10_nfa * math.log(10.0)
+
+
 def panorama_report(setting: str, descriptor, map_images) -> dict:
     """Whether a traverse's thumbnails are compared as 360-degree panoramas, and why.
 
@@ -433,6 +441,7 @@ def score_sequence_run(dataset, settings: EvaluationSettings, results, *, featur
          "log_odds": r.log_odds, "score": r.score, "accepted": r.accepted,
          "correct": bool(c), "n_places": r.n_places,
          "n_inliers": r.geometric.n_inliers if r.geometric is not None else "",
+         "geometric_evidence": _evidence_column(r.geometric, lc.get("geometric_evidence", True)),
          "status": "skipped" if is_skipped(r) else "ok", "reason": skipped.get(r.frame, "")}
         for r, c in zip(results, main.correct)
     ]
@@ -552,6 +561,7 @@ def evaluate_traverses(dataset, models, settings: EvaluationSettings, observatio
          "correct": bool(s.correct[i]), "detection": int(s.detections[i]),
          "accepted": bool(s.accepted[i]),
          "n_inliers": int(inliers[i]) if inliers is not None and inliers[i] >= 0 else "",
+         "geometric_evidence": float(evidence[i]) if evidence is not None and s.detections[i] >= 0 else "",
          "status": "skipped" if i in q_skipped else "ok", "reason": q_skipped.get(i, "")}
         for i in range(len(queries))
     ]
