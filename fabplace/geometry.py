@@ -26,6 +26,8 @@ __all__ = ["GeometricCheck", "log10_false_alarms", "ratio_matches_hamming", "ver
 _MIN_MATCHES = 8  # the 8-point minimum; RANSAC on fewer matches says nothing
 
 
+_LN10 = math.log(10.0)
+
 @dataclass(frozen=True)
 class GeometricCheck:
     """Outcome of :func:`verify_pair`.
@@ -51,6 +53,15 @@ class GeometricCheck:
     accepted: bool
     inlier_ratio: float
     log10_nfa: float = float("inf")
+
+    @property
+    def evidence(self) -> float:
+        """What an accepted geometry says for "same place" against "chance", in nats:
+        ``ln(1 / NFA)`` (``-log10_nfa * ln 10``); 0.0 when the check failed or the bound is
+        not defined (too few inliers). The ranking score of ``loop_closure.geometric_evidence``."""
+        if not self.accepted or not math.isfinite(self.log10_nfa):
+            return 0.0
+        return -self.log10_nfa * _LN10
 
 
 def log10_false_alarms(n_matches: int, n_inliers: int, alpha: float) -> float:

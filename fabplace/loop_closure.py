@@ -58,8 +58,6 @@ from .verification_store import VerificationStore
 
 logger = logging.getLogger(__name__)
 
-_LN10 = math.log(10.0)
-
 
 STATE_KIND = "loop_closure_state"
 STATE_VERSION = 1
@@ -567,9 +565,8 @@ class LoopClosureDetector:
         else:
             best_frame, prob, log_odds = -1, 0.0, -np.inf
         score = log_odds if verified else -np.inf
-        if verified and geometric is not None and self.geometric_evidence \
-                and math.isfinite(geometric.log10_nfa):
-            score = score - geometric.log10_nfa * _LN10  # + ln(1 / NFA), in nats like log_odds
+        if verified and geometric is not None and self.geometric_evidence:
+            score = score + geometric.evidence  # ln(1 / NFA), in nats like log_odds
         if pruned is not None:  # the exact decision (the reported probability is a bound)
             detection = bool(best == int(pruned.places[0]) and pruned.accepted and score > -np.inf)
         else:
@@ -603,14 +600,17 @@ class LoopClosureDetector:
 
     # ----------------------------------------------------------------------------------
     # pruned search (FabMap2 at scale)
-    def _smoothing(self) -> float:
-        return float(self.fabmap.smoothing)
+    def _smoothed_at_bound(self, pruned, score, n_places) -> float:
+        """Smoothed posterior of a hypothesis of ``score`` at the normaliser's upper bound."""
+        s = float(self.fabmap.smoothing)
+        p = math.exp(min(float(score) - float(pruned.log_normaliser[1]), 0.0))
+        return p * s + (1.0 - s) / (n_places + 1)
 
     def _pruned_candidates(self, obs, n_places):
         """:meth:`FabMap2.search_pruned` for the verification candidates, deciding the
         smoothed-posterior threshold exactly: smoothed = p s + (1 - s) / n_hyp >= t is
         p >= (t - (1 - s) / n_hyp) / s."""
-        s = self._smoothing()
+        s = float(self.fabmap.smoothing)
         k = self.verify_top_k if self.geometric_verification else 1
         t = (self.threshold - (1.0 - s) / (n_places + 1)) / s if s > 0 else self.threshold
         return self.fabmap.search_pruned(obs, k, threshold=min(max(t, 1e-300), 1.0))
@@ -619,17 +619,12 @@ class LoopClosureDetector:
         """(smoothed probability, log-odds) of a candidate at the normaliser's upper bound."""
         where = np.flatnonzero(pruned.places == place)
         score = float(pruned.scores[where[0]])
-        hi = float(pruned.log_normaliser[1])
-        p = math.exp(min(score - hi, 0.0))
-        s = self._smoothing()
-        gap = hi - score  # log(normaliser / this place's mass) >= 0
+        gap = float(pruned.log_normaliser[1]) - score  # log(normaliser / this place's mass) >= 0
         log_odds = -math.log(math.expm1(gap)) if gap > 0 else np.inf
-        return p * s + (1.0 - s) / (n_places + 1), float(log_odds)
+        return self._smoothed_at_bound(pruned, score, n_places), float(log_odds)
 
     def _pruned_new_place(self, pruned, n_places):
-        s = self._smoothing()
-        p = math.exp(min(float(pruned.new_place_score) - float(pruned.log_normaliser[1]), 0.0))
-        return float(p * s + (1.0 - s) / (n_places + 1))
+        return float(self._smoothed_at_bound(pruned, pruned.new_place_score, n_places))
 
     # ----------------------------------------------------------------------------------
     # state export / import (checkpoints of long runs)

@@ -104,3 +104,13 @@ def test_config_key_reaches_the_detector():
         assert det.max_false_alarms == want
     with pytest.raises(ValueError, match="max_false_alarms"):
         resolve_config(["loop_closure.max_false_alarms=0"])
+
+
+def test_evidence_is_ln_one_over_nfa_of_accepted_geometries_only():
+    from fabplace.geometry import GeometricCheck
+
+    ok = GeometricCheck(60, 40, True, 40 / 60, -12.5)
+    assert ok.evidence == pytest.approx(12.5 * math.log(10.0), rel=1e-15)
+    assert GeometricCheck(60, 40, False, 40 / 60, -12.5).evidence == 0.0  # rejected
+    assert GeometricCheck(10, 7, True, 0.7).evidence == 0.0  # bound undefined (inf)
+    assert GeometricCheck(60, 25, True, 25 / 60, 3.0).evidence == pytest.approx(-3.0 * math.log(10.0))

@@ -32,8 +32,9 @@ def _nearest_in_clusters(Q, members, indptr, indices, pair_query, pair_cluster, 
 
     Notes
     -----
-    The distance is ``sqrt(sum((q - x)**2))`` summed in dimension order, the loop of
-    ``scipy.spatial.distance.cdist(..., "euclidean")``; identical rows give exactly 0.
+    The distance is ``sqrt(sum((q - x)**2))`` over four running sums (dimensions d mod 4,
+    added pairwise at the end), so it may differ from ``scipy.spatial.distance.cdist`` in
+    the last bit; identical rows give exactly 0.
     """
     D = Q.shape[1]
     D4 = D - D % 4

@@ -203,7 +203,7 @@ def _evidence_column(check, enabled: bool):
     added to the ranking score (``loop_closure.geometric_evidence``), empty when none did."""
     if not enabled or check is None or not check.accepted or not math.isfinite(check.log10_nfa):
         return ""
-    return -check.log10_nfa * math.log(10.0)
+    return check.evidence
 
 
 def panorama_report(setting: str, descriptor, map_images) -> dict:
@@ -285,8 +285,8 @@ def verify_traverse(log_likelihood: np.ndarray, query_features, map_features, lo
                                           random_state=random_state)
         if check is not None:
             inliers[i] = check.n_inliers
-            if out[i] >= 0 and math.isfinite(check.log10_nfa):
-                evidence[i] = -check.log10_nfa * math.log(10.0)
+            if out[i] >= 0:
+                evidence[i] = check.evidence
     extra = ((inliers,) if return_inliers else ()) + ((evidence,) if return_evidence else ())
     return (out, *extra) if extra else out
 
