@@ -152,6 +152,25 @@ def _first_at_least(pool, a, end, x):
     return hi
 
 
+def _window_segment(pool, qs, start, count, cur, t, lo, hi):
+    """Pair ``t``'s postings inside the window [lo, hi): (word, first, end) positions in
+    ``pool``, searched from the list's cursor, which moves to the end (lists are visited
+    window after window, in increasing place order)."""
+    q = qs[t]
+    end = start[q] + count[q]
+    a0 = _first_at_least_jit(pool, cur[t], end, lo)
+    b0 = _first_at_least_jit(pool, a0, end, hi)
+    cur[t] = b0
+    return q, a0, b0
+
+
+def _accumulate_segment(pool, a0, b0, lo, accw, w, stats):
+    """Add ``w`` to the window accumulator of every place in ``pool[a0:b0]``, counted."""
+    _scatter_jit(pool, a0, b0, lo, accw, w)
+    stats[ST_POSTINGS_VISITED] += b0 - a0
+    stats[ST_SEGMENTS_VISITED] += 1
+
+
 def _pruned_top_k(qs, ws, m, start, count, pool, defaults, n, fwd_indptr, fwd_indices,
                   ext_head, ext_pool, by_default, valid, blockmax, bsize, dcode, dq_lo, dq_step,
                   window, first_window, seed_budget,
@@ -357,14 +376,8 @@ def _pruned_top_k(qs, ws, m, start, count, pool, defaults, n, fwd_indptr, fwd_in
         # accumulate the essential segments into the window (in cache)
         for j in range(e, m):
             t = asc[j]
-            q = qs[t]
-            end = start[q] + count[q]
-            a0 = _first_at_least_jit(pool, cur[t], end, lo)
-            b0 = _first_at_least_jit(pool, a0, end, hi)
-            _scatter_jit(pool, a0, b0, lo, accw, w32[t])
-            cur[t] = b0
-            stats[ST_POSTINGS_VISITED] += b0 - a0
-            stats[ST_SEGMENTS_VISITED] += 1
+            q, a0, b0 = _window_segment_jit(pool, qs, start, count, cur, t, lo, hi)
+            _accumulate_segment_jit(pool, a0, b0, lo, accw, w32[t], stats)
         base = pref[e]
         # candidates: the places whose bound default + acc + pref[e] reaches theta, by the
         # defaults' coarse bounds (exact ones at the end)
@@ -391,11 +404,7 @@ def _pruned_top_k(qs, ws, m, start, count, pool, defaults, n, fwd_indptr, fwd_in
         while n_c > 0 and j > e_min:
             j -= 1
             t = asc[j]
-            q = qs[t]
-            end = start[q] + count[q]
-            a0 = _first_at_least_jit(pool, cur[t], end, lo)
-            b0 = _first_at_least_jit(pool, a0, end, hi)
-            cur[t] = b0
+            q, a0, b0 = _window_segment_jit(pool, qs, start, count, cur, t, lo, hi)
             s_bm = bm_slot[q]
             if s_bm >= 0 and n_c * probe_cost < b0 - a0:
                 stats[ST_BITS_PROBED] += n_c
@@ -405,9 +414,7 @@ def _pruned_top_k(qs, ws, m, start, count, pool, defaults, n, fwd_indptr, fwd_in
             if n_c * exact_cost <= b0 - a0:
                 skipped += u[t]
                 continue
-            _scatter_jit(pool, a0, b0, lo, accw, w32[t])
-            stats[ST_POSTINGS_VISITED] += b0 - a0
-            stats[ST_SEGMENTS_VISITED] += 1
+            _accumulate_segment_jit(pool, a0, b0, lo, accw, w32[t], stats)
             n_c = _filter_coarse_jit(candw, n_c, accw, dcode, dq_lo, dq_step, lo,
                                      lim - (pref[j] + skipped))
         base = pref[j] + skipped
@@ -419,11 +426,7 @@ def _pruned_top_k(qs, ws, m, start, count, pool, defaults, n, fwd_indptr, fwd_in
         while n_c > 0 and jn < n_neg:
             t = by_w[jn]
             jn += 1
-            q = qs[t]
-            end = start[q] + count[q]
-            a0 = _first_at_least_jit(pool, cur[t], end, lo)
-            b0 = _first_at_least_jit(pool, a0, end, hi)
-            cur[t] = b0
+            q, a0, b0 = _window_segment_jit(pool, qs, start, count, cur, t, lo, hi)
             s_bm = bm_slot[q]
             if s_bm >= 0 and n_c * probe_cost < b0 - a0:
                 stats[ST_BITS_PROBED] += n_c
@@ -431,10 +434,8 @@ def _pruned_top_k(qs, ws, m, start, count, pool, defaults, n, fwd_indptr, fwd_in
                 n_c = _probe_filter_jit(bm, s_bm, candw, n_c, accw, w32[t], dcode, dq_lo,
                                         dq_step, lo, lim - base)
             elif b0 - a0 < min(budget, n_c * exact_cost):
-                _scatter_jit(pool, a0, b0, lo, accw, w32[t])
+                _accumulate_segment_jit(pool, a0, b0, lo, accw, w32[t], stats)
                 budget -= b0 - a0
-                stats[ST_POSTINGS_VISITED] += b0 - a0
-                stats[ST_SEGMENTS_VISITED] += 1
                 n_c = _filter_coarse_jit(candw, n_c, accw, dcode, dq_lo, dq_step, lo,
                                          lim - base)
             if budget <= 0.0:
@@ -679,6 +680,8 @@ _better_jit = jit(_better)
 _heap_insert_jit = jit(_heap_insert)
 _exact_score_jit = jit(_exact_score)
 _first_at_least_jit = jit(_first_at_least)
+_window_segment_jit = jit(_window_segment)
+_accumulate_segment_jit = jit(_accumulate_segment)
 _pruned_top_k_jit = jit(_pruned_top_k)
 _block_maxima_jit = jit(_block_maxima)
 _scatter_jit = jit(_scatter)
