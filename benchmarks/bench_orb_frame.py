@@ -11,11 +11,14 @@ frames, as ``fabplace run IMAGES`` does, and times every stage of every frame:
   matching and the rest (RANSAC fundamental matrix and its bookkeeping);
 * ``other``: the rest of ``LoopClosureDetector.process`` (adding places, gates, result).
 
-The baseline, measured in the same run on the same frames after the online pass: OpenCV's
-bare ``detectAndCompute`` with the same settings on the same upsampled grey pixels
-(:func:`fabplace.evaluation.frame_timing.time_extraction`, what ``summary.json`` reports).
-The end-to-end figure is decode + extract + words + ``process``; the ratio is its median over
-the baseline's median. The ratio-test matching is also timed with OpenCV's
+The baseline, measured in the same run on the same frames: OpenCV's bare
+``detectAndCompute`` with the same settings on the same upsampled grey pixels, once after the
+online pass (:func:`fabplace.evaluation.frame_timing.time_extraction`, what ``summary.json``
+reports) and once interleaved, each frame right after its own pipeline (``interleaved_*``:
+the host's speed drifts by 20-40 % between the two passes here, and the interleaved ratio
+does not move with it). The end-to-end figure is decode + extract + words + ``process``;
+the ratio is its median over the baseline's median. ``without_decode_*`` starts from the
+decoded frame, as a camera hands it over and as the baseline does. The ratio-test matching is also timed with OpenCV's
 ``BFMatcher.knnMatch`` (the previous implementation) on the same pairs, as a second baseline.
 
     python benchmarks/bench_orb_frame.py --frames 300 --json benchmarks/results/orb_frame.json
@@ -38,7 +41,7 @@ import numpy as np
 
 from fabplace import geometry, loop_closure
 from fabplace.config import resolve_config
-from fabplace.evaluation.frame_timing import time_extraction
+from fabplace.evaluation.frame_timing import detector_input, opencv_detector, time_extraction
 from fabplace.evaluation.protocol import build_detector, build_fabmap
 from fabplace.training import load_models
 
@@ -98,7 +101,8 @@ def run(paths, *, lazy: bool, min_inliers: int, variant: str = "fabmap1"):
     match.fn = keep_pair
     loop_closure.verify_candidates, geometry.ratio_matches_hamming = verify, match
     rows = {s: [] for s in STAGES}
-    total, images, n_accepted = [], [], 0
+    total, after_decode, images, n_accepted = [], [], [], 0
+    bare, bare_seconds = opencv_detector(enc.extractor), []
     try:
         # warm-up (numba compilation or cache load, OpenCV buffers) on a throwaway detector
         warm = build_detector(build_fabmap(models.tree, cfg, models.training_observations), cfg)
@@ -126,8 +130,15 @@ def run(paths, *, lazy: bool, min_inliers: int, variant: str = "fabmap1"):
             rows["verify_ransac"].append(v - m)
             rows["other"].append((t4 - t3) - res.inference_ms / 1e3 - v)
             total.append(t4 - t0)
+            after_decode.append(t4 - t1)
             n_accepted += bool(res.accepted)
             images.append(img)
+            # the baseline interleaved: OpenCV alone on this frame's pixels, right after it,
+            # so a change in the host's speed during the run moves both sides alike
+            grey = detector_input(enc.extractor, img)
+            t5 = time.perf_counter()
+            bare.detectAndCompute(grey, None)
+            bare_seconds.append(time.perf_counter() - t5)
     finally:
         loop_closure.verify_candidates, geometry.ratio_matches_hamming = verify.fn, real_match
     # baselines, same run, same frames: OpenCV's extraction alone, OpenCV's matcher
@@ -155,6 +166,13 @@ def run(paths, *, lazy: bool, min_inliers: int, variant: str = "fabmap1"):
         "end_to_end_ms_mean": float(1e3 * np.mean(total)),
         "opencv_extract_ms_median": float(base),
         "end_to_end_over_extract": float(end_to_end / base),
+        # the frame already in memory (a camera's frame): what the encode + FAB-MAP +
+        # verification counts, against the baseline, which also starts from decoded pixels
+        "without_decode_ms_median": float(1e3 * np.median(after_decode)),
+        "without_decode_over_extract": float(1e3 * np.median(after_decode) / base),
+        "interleaved_extract_ms_median": float(1e3 * np.median(bare_seconds)),
+        "end_to_end_over_interleaved_extract": float(np.median(total) / np.median(bare_seconds)),
+        "without_decode_over_interleaved_extract": float(np.median(after_decode) / np.median(bare_seconds)),
         "n_verified_pairs": len(pairs),
         "match_pairs_timed": len(ocv),
         "match_ms_median": float(1e3 * np.median(ours)) if ours else None,
@@ -168,7 +186,8 @@ def main(argv=None):
     ap.add_argument("--frames", type=int, default=300, help="first N lip6 frames (default 300)")
     ap.add_argument("--lazy", action="store_true", help="only the lazy-verification run")
     ap.add_argument("--eager", action="store_true", help="only the default (eager) verification run")
-    ap.add_argument("--min-inliers", type=int, default=40)
+    ap.add_argument("--min-inliers", type=int, default=20,
+                    help="loop_closure.min_inliers (default 20, the shipped default)")
     ap.add_argument("--variant", nargs="+", default=["fabmap1"], choices=["fabmap1", "fabmap2"],
                     help="FAB-MAP variant(s) to run, each in turn in the same process (default fabmap1)")
     ap.add_argument("--json", help="write the results here")
@@ -189,7 +208,11 @@ def main(argv=None):
             print(f"  {s:14s} median {r['stage_ms_median'][s]:7.3f} ms   mean {r['stage_ms_mean'][s]:7.3f} ms")
         print(f"  end to end     median {r['end_to_end_ms_median']:7.3f} ms   mean {r['end_to_end_ms_mean']:7.3f} ms")
         print(f"  OpenCV ORB extraction alone: median {r['opencv_extract_ms_median']:.3f} ms -> "
-              f"end to end / extraction = {r['end_to_end_over_extract']:.2f}")
+              f"end to end / extraction = {r['end_to_end_over_extract']:.2f}; "
+              f"without decoding {r['without_decode_ms_median']:.3f} ms = {r['without_decode_over_extract']:.2f}")
+        print(f"  OpenCV ORB extraction interleaved (each frame right after its pipeline): median "
+              f"{r['interleaved_extract_ms_median']:.3f} ms -> end to end {r['end_to_end_over_interleaved_extract']:.2f}, "
+              f"without decoding {r['without_decode_over_interleaved_extract']:.2f}")
         if r["match_ms_median"] is not None:
             print(f"  ratio-test matching: {r['match_ms_median']:.3f} ms vs OpenCV knnMatch "
                   f"{r['opencv_knnmatch_ms_median']:.3f} ms ({r['match_speedup_vs_opencv']:.1f}x)")

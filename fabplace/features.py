@@ -14,6 +14,7 @@ cleanly (Dask, multiprocessing) and are safe to share between threads.
 from __future__ import annotations
 
 import logging
+import threading
 from dataclasses import dataclass
 from typing import Any
 
@@ -26,6 +27,12 @@ from .params import ParamsMixin
 from .validation import check_choice, check_float, check_int
 
 logger = logging.getLogger(__name__)
+
+# OpenCV detectors already built, per thread (an OpenCV Feature2D is not documented as safe to
+# share between threads), keyed by extractor class and parameters: building one per image
+# cost 0.3-0.5 ms of a 7 ms ORB extraction (tests/test_features.py checks the answers agree)
+_DETECTORS = threading.local()
+_MAX_DETECTORS_PER_THREAD = 8
 
 #: Where keypoints come from: the detector, a dense grid, or the grid when detection fails.
 KEYPOINT_MODES = ("detect", "grid", "auto")
@@ -274,6 +281,21 @@ class OpenCVExtractor(ParamsMixin):
     def _create(self):  # pragma: no cover - overridden
         raise NotImplementedError
 
+    def _detector(self):
+        """This thread's OpenCV detector for the current parameters (built, and so
+        validated, by :meth:`_create` the first time)."""
+        key = (type(self), repr(sorted(self.get_params().items())))
+        cache = getattr(_DETECTORS, "by_key", None)
+        if cache is None:
+            cache = _DETECTORS.by_key = {}
+        detector = cache.get(key)
+        if detector is None:
+            detector = self._create()
+            if len(cache) >= _MAX_DETECTORS_PER_THREAD:
+                cache.clear()
+            cache[key] = detector
+        return detector
+
     def keypoint_mode(self) -> str:
         """The validated ``keypoints`` parameter (one of :data:`KEYPOINT_MODES`)."""
         return check_choice("keypoints", self.keypoints, KEYPOINT_MODES)
@@ -307,7 +329,7 @@ class OpenCVExtractor(ParamsMixin):
         mode = self.keypoint_mode()
         threshold = self._min_keypoints()
         original = to_grey(image)
-        detector = self._create()
+        detector = self._detector()
         shape = original.shape
         up = self.upsample_factor(shape)
         # small images give too few keypoints (corridor 160x120: ~80 SIFT); detect on an

@@ -281,8 +281,9 @@ def verify_pair(
     Returns
     -------
     GeometricCheck
-        Fewer than 2 features on either side, or fewer than 8 ratio-test matches,
-        give ``accepted=False`` with ``n_inliers == 0`` (no exception).
+        Fewer than 2 features on either side, or fewer ratio-test matches than 8 or than
+        ``min_inliers``, give ``accepted=False`` with ``n_inliers == 0`` and no RANSAC run
+        (no exception): the pair could not pass whatever geometry RANSAC found.
 
     Raises
     ------
@@ -316,7 +317,10 @@ def verify_pair(
     else:
         q_idx, t_idx = _ratio_matches_opencv(a.descriptors, b.descriptors, ratio, cv2.NORM_L2)
     n_matches = int(q_idx.size)
-    if n_matches < _MIN_MATCHES:
+    if n_matches < max(_MIN_MATCHES, min_inliers):
+        # RANSAC cannot find more inliers than there are matches, so such a pair fails
+        # whatever it fits; skipping it is most of verification's time saved (lip6, ORB
+        # bundle: these low-inlier-ratio pairs run to max_iters, 0.5 of 1.2 s of RANSAC)
         return _rejected(n_matches)
 
     pts_a = np.ascontiguousarray(a.keypoints[q_idx, :2], dtype=np.float32)

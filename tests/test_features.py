@@ -15,7 +15,7 @@ from fabplace.features import (
     extractor_from_params,
     make_extractor,
 )
-from fabplace.images import read_image
+from fabplace.images import read_image, to_grey
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
 LIP6 = DATA / "lip6-outdoor" / "images"
@@ -190,6 +190,11 @@ def test_invalid_params_raise_on_extract():
 
 
 def test_missing_sift_is_clear_error(monkeypatch):
+    import threading
+
+    from fabplace import features
+
+    monkeypatch.setattr(features, "_DETECTORS", threading.local())  # no detector built yet
     monkeypatch.delattr(cv2, "SIFT_create")
     with pytest.raises(FabplaceError, match="SIFT_create"):
         SiftExtractor().extract(_texture())
@@ -240,3 +245,33 @@ def test_keypoint_conversion_equals_reading_each_keypoint():
     kps = cv2.ORB_create(500).detect(img, None)
     assert len(kps) > 50
     np.testing.assert_array_equal(_keypoints_to_array(kps), _keypoint_rows_reference(kps))
+
+
+@pytest.mark.parametrize("cls", [SiftExtractor, OrbExtractor], ids=IDS)
+def test_reused_detector_gives_a_fresh_detectors_answers_and_follows_set_params(cls):
+    """The per-thread detector cache: the same features as a detector built for the image,
+    new parameters take effect at once (and are validated), and threads get the same answers."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    images = [_texture(seed=s) for s in range(4)]
+    ex = cls(n_features=40)
+    first = [ex.extract(im) for im in images]
+    again = [ex.extract(im) for im in images]  # from the cached detector
+    for a, b, im in zip(first, again, images):
+        np.testing.assert_array_equal(a.keypoints, b.keypoints)
+        np.testing.assert_array_equal(a.descriptors, b.descriptors)
+        fresh = ex._create()  # a detector of its own, as before the cache
+        kps, desc = fresh.detectAndCompute(to_grey(im), None)
+        np.testing.assert_array_equal(b.descriptors, np.asarray(desc, b.descriptors.dtype))
+    ex.set_params(n_features=10)
+    assert all(ex.extract(im).n <= 12 for im in images)  # SIFT keeps ties at the cut
+    bad = "n_features" if cls is SiftExtractor else "n_levels"
+    ex.set_params(**{bad: -1})
+    with pytest.raises(ValueError, match=bad):
+        ex.extract(images[0])
+    ex.set_params(**{bad: cls().get_params()[bad]})
+    ex.set_params(n_features=40)
+    with ThreadPoolExecutor(2) as pool:
+        threaded = list(pool.map(ex.extract, images * 3))
+    for a, b in zip(first * 3, threaded):
+        np.testing.assert_array_equal(a.descriptors, b.descriptors)

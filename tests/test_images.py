@@ -202,3 +202,35 @@ def test_to_grey_matches_bgr_conversion():
     out = to_grey(grey)
     assert out.shape == grey.shape
     np.testing.assert_array_equal(out, grey)
+
+
+# (OpenCV writes 4-channel float TIFFs it cannot read back, so float is tested with 3)
+@pytest.mark.parametrize("dtype,ext,channels", [
+    (np.uint8, ".png", 3), (np.uint8, ".png", 4), (np.uint16, ".png", 3), (np.uint16, ".png", 4),
+    (np.float32, ".tiff", 3), (np.int16, ".tiff", 3), (np.int16, ".tiff", 4), (np.float64, ".tiff", 3)])
+def test_colour_files_read_as_the_channel_reversal_of_opencvs_decode(tmp_path, dtype, ext, channels):
+    """BGR(A) -> RGB goes through cv2.cvtColor where it has a kernel (uint8, uint16, float32)
+    and through numpy's channel reversal otherwise: the same pixels either way."""
+    from fabplace.images import as_image, read_image_info
+
+    rng = np.random.default_rng(channels)
+    if np.dtype(dtype).kind == "f":
+        raw = rng.random((13, 17, channels)).astype(dtype)
+    else:
+        info = np.iinfo(dtype)
+        raw = rng.integers(max(info.min, 0), info.max, (13, 17, channels), endpoint=True).astype(dtype)
+    path = tmp_path / f"img{ext}"
+    if not cv2.imwrite(str(path), raw):
+        pytest.skip(f"this OpenCV cannot write {np.dtype(dtype)} {ext}")
+    decoded = cv2.imdecode(np.fromfile(path, np.uint8), cv2.IMREAD_ANYCOLOR | cv2.IMREAD_ANYDEPTH)
+    if decoded is None:
+        pytest.skip(f"this OpenCV cannot read back its {channels}-channel {np.dtype(dtype)} {ext}")
+    try:
+        expected = as_image(np.ascontiguousarray(decoded[:, :, 2::-1]))
+    except Exception as exc:  # a dtype as_image refuses: read_image_info must refuse it too
+        with pytest.raises(type(exc)):
+            read_image_info(path, max_side=0)
+        return
+    image, _ = read_image_info(path, max_side=0)
+    assert image.shape == (13, 17, 3) and image.flags["C_CONTIGUOUS"]
+    np.testing.assert_array_equal(image, expected)

@@ -129,6 +129,38 @@ def test_hamming_kernels_equal_brute_force(n, k, n_bytes, low_entropy, seed):
             assert np.all(best == -1)
 
 
+@pytest.mark.parametrize("n", [0, 1, 2, 7, 64, 65, 129])
+@pytest.mark.parametrize("k", [1, 2, 3, 40])
+def test_256_bit_paths_equal_brute_force_interpreted_and_compiled(n, k):
+    """The W = 4 fast paths (two rows per pass, packed keys), interpreted and compiled, against
+    the distance matrix: odd row counts (the last row paired with itself), chunk borders, one
+    or two centres, and tied minima (duplicated centres and rows on a centre)."""
+    rng = np.random.default_rng(1000 * n + k)
+    x = descriptors(rng, n, 32, True)
+    c = descriptors(rng, k, 32, True)
+    if k >= 3:
+        c[2] = c[0]  # a tie between centres 0 and 2: 0 wins, d2 == d1
+        x[: min(n, 3)] = c[0]
+    X, C = words64(x), words64(c)
+    dm = hamming_matrix(x, c) if n else np.zeros((0, k), np.int64)
+    Ct = np.ascontiguousarray(C.T)
+    for rows in (hk._nearest_rows_256, hk._nearest_rows_256.py_func):
+        labels, dists = np.full(n, -7, np.int64), np.full(n, -7, np.int64)
+        rows(X, 0, n, Ct, labels, dists)
+        np.testing.assert_array_equal(labels, dm.argmin(axis=1) if n else labels)
+        np.testing.assert_array_equal(dists, dm.min(axis=1) if n else dists)
+    if k < 2:
+        return
+    srt = np.sort(dm, axis=1)
+    for two in (hk._two_nearest_rows_256, hk._two_nearest_rows_256.py_func):
+        best, d1, d2 = (np.full(n, -7, np.int64) for _ in range(3))
+        two(X, Ct, best, d1, d2)
+        if n:
+            np.testing.assert_array_equal(best, dm.argmin(axis=1))
+            np.testing.assert_array_equal(d1, srt[:, 0])
+            np.testing.assert_array_equal(d2, srt[:, 1])
+
+
 def _orb_bundle():
     from fabplace.training import load_models
 
@@ -206,3 +238,33 @@ def test_verify_pair_binary_features_without_matches():
     b = Features(kp[:1], rng.integers(0, 256, (1, 32), dtype=np.uint8), True)
     check = verify_pair(a, b)
     assert (check.n_matches, check.n_inliers, check.accepted) == (0, 0, False)
+
+
+@needs_lip6
+def test_pairs_with_fewer_matches_than_min_inliers_skip_ransac_and_decide_the_same(lip6_orb, monkeypatch):
+    """A pair with fewer ratio-test matches than ``min_inliers`` cannot pass, so RANSAC is not
+    run on it; every decision equals the one RANSAC's inlier count gives (``min_inliers=0``
+    runs RANSAC on every pair with >= 8 matches and leaves the decision to the count)."""
+    _, feats = lip6_orb
+    pairs = [(i, j) for i in range(0, 60, 3) for j in (i + 1, i + 4, 59 - i) if j < 60 and j != i]
+    full = [verify_pair(feats[i], feats[j], min_inliers=0) for i, j in pairs]
+    calls = []
+    real = cv2.findFundamentalMat
+
+    def spy(pts_a, *args):
+        calls.append(len(pts_a))
+        return real(pts_a, *args)
+
+    monkeypatch.setattr(geometry.cv2, "findFundamentalMat", spy)
+    for need in (20, 40):
+        calls.clear()
+        checks = [verify_pair(feats[i], feats[j], min_inliers=need) for i, j in pairs]
+        few = [f.n_matches < need for f in full]
+        assert any(few) and not all(few)  # both kinds of pair are present
+        assert [c.accepted for c in checks] == [f.n_inliers >= need and f.n_matches >= 8 for f in full]
+        assert [c.n_matches for c in checks] == [f.n_matches for f in full]
+        for c, f, skipped in zip(checks, full, few):
+            assert c.n_inliers == (0 if skipped else f.n_inliers)  # the same RANSAC otherwise
+        assert len(calls) == sum(not s and f.n_matches >= 8 for s, f in zip(few, full))
+        assert min(calls) >= need
+
