@@ -28,6 +28,7 @@ signature with :func:`init_param_names`.
 """
 from __future__ import annotations
 
+import functools
 import inspect
 import math
 import numbers
@@ -60,16 +61,22 @@ def init_param_names(cls) -> list[str]:
     RuntimeError
         ``__init__`` takes ``*args`` (its parameters could not be named), as scikit-learn.
     """
-    init = cls.__init__
+    return list(_init_param_names(cls, cls.__init__))
+
+
+@functools.lru_cache(maxsize=512)
+def _init_param_names(cls, init) -> tuple[str, ...]:
+    # cached per (class, __init__): inspect.signature costs ~40 us, and get_params runs on
+    # per-frame paths (the extractor's detector cache, equality of parameter objects)
     if init is object.__init__:
-        return []
+        return ()
     params = [p for p in inspect.signature(init).parameters.values()
               if p.name != "self" and p.kind != p.VAR_KEYWORD]
     for p in params:
         if p.kind == p.VAR_POSITIONAL:
             raise RuntimeError(f"{cls.__name__}.__init__ takes *{p.name}: an estimator must "
                                f"name each of its parameters in the signature")
-    return [p.name for p in params]
+    return tuple(p.name for p in params)
 
 
 def _is_scalar_nan(x) -> bool:

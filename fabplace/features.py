@@ -14,6 +14,7 @@ cleanly (Dask, multiprocessing) and are safe to share between threads.
 from __future__ import annotations
 
 import logging
+import operator
 import threading
 from dataclasses import dataclass
 from typing import Any
@@ -33,6 +34,8 @@ logger = logging.getLogger(__name__)
 # cost 0.3-0.5 ms of a 7 ms ORB extraction (tests/test_features.py checks the answers agree)
 _DETECTORS = threading.local()
 _MAX_DETECTORS_PER_THREAD = 8
+_SIZE = operator.attrgetter("size")
+_ANGLE = operator.attrgetter("angle")
 
 #: Where keypoints come from: the detector, a dense grid, or the grid when detection fails.
 KEYPOINT_MODES = ("detect", "grid", "auto")
@@ -234,10 +237,11 @@ def _keypoints_to_array(keypoints) -> np.ndarray:
     if n == 0:
         return out
     # OpenCV converts the positions in C++ (a 1000-keypoint frame: 0.2 ms instead of 0.7 ms
-    # for a tuple per keypoint); size and angle are read one attribute at a time
+    # for a tuple per keypoint); size and angle are read one attribute at a time, through
+    # C-level getters (map + attrgetter: 0.15 ms against 0.18 for generator expressions)
     out[:, :2] = np.asarray(cv2.KeyPoint_convert(keypoints), dtype=np.float32).reshape(n, 2)
-    out[:, 2] = np.fromiter((k.size for k in keypoints), dtype=np.float32, count=n)
-    out[:, 3] = np.fromiter((k.angle for k in keypoints), dtype=np.float32, count=n)
+    out[:, 2] = np.fromiter(map(_SIZE, keypoints), dtype=np.float32, count=n)
+    out[:, 3] = np.fromiter(map(_ANGLE, keypoints), dtype=np.float32, count=n)
     return out
 
 
@@ -284,7 +288,8 @@ class OpenCVExtractor(ParamsMixin):
     def _detector(self):
         """This thread's OpenCV detector for the current parameters (built, and so
         validated, by :meth:`_create` the first time)."""
-        key = (type(self), repr(sorted(self.get_params().items())))
+        # the raw values (get_params would convert each to JSON on every image)
+        key = (type(self), repr([getattr(self, p) for p in self._param_names()]))
         cache = getattr(_DETECTORS, "by_key", None)
         if cache is None:
             cache = _DETECTORS.by_key = {}
