@@ -183,6 +183,10 @@ SCHEMA: dict[str, Any] = {
         # images are far smaller, so their results do not change (fabplace.images)
         "max_side": Option("int", 1600, "working resolution: images whose longer side exceeds this are "
                            "shrunk to it before extraction (0 = no limit)", low=0),
+        # fabplace run: decoding the next frame overlaps encoding this one (OpenCV's decoders
+        # release the GIL); 1 frame ahead hides the decode, more only holds more frames
+        "prefetch": Option("int", 1, "fabplace run: frames read (decoded) ahead in a background thread, "
+                           "overlapping decoding with encoding (0 = off)", low=0, high=64),
     },
     "words": {
         # none = the encoder's own setting (hard unless it was saved with multiple assignment);

@@ -130,7 +130,7 @@ def compose_bits(encoder, parts: FrameParts) -> np.ndarray:
 
 def encode_frame_parts(encoder, images: Iterable, *, descriptor=None, features: bool = True, start: int = 0,
                        on_bad_image: str = "error", skipped: dict | None = None,
-                       downscaled: list | None = None) -> Iterable[tuple]:
+                       downscaled: list | None = None, prefetch: int = 0) -> Iterable[tuple]:
     """:func:`fabplace.evaluation.protocol.encode_frames`, yielding :class:`FrameParts` for the bits.
 
     Each image is read once: local features, visual words, raw global descriptors and the
@@ -145,7 +145,7 @@ def encode_frame_parts(encoder, images: Iterable, *, descriptor=None, features: 
     """
     return encode_frames(encoder, images, descriptor=descriptor, features=features, start=start,
                          on_bad_image=on_bad_image, skipped=skipped, downscaled=downscaled,
-                         encode_one=_frame_parts_of)
+                         encode_one=_frame_parts_of, prefetch=prefetch)
 
 
 def _frame_parts_of(encoder, source):

@@ -7,7 +7,7 @@ import json
 import logging
 import os
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -207,9 +207,46 @@ def _observation_of(encoder, source):
     return obs.bits, obs.features, img, info
 
 
+def _prefetched(encoder, items: Iterable, depth: int) -> Iterator[tuple]:
+    """``(item, future)`` pairs, each future reading the item's pixels in a background thread.
+
+    The reads run ``depth`` items ahead of the consumer, in order, on one worker thread, so
+    decoding the next frame (PNG, JPEG, a bag message) overlaps the extraction and FAB-MAP
+    of this one: OpenCV's decoders release the GIL. The source itself is advanced here, in
+    the consumer's thread (a video is decoded by its iterator, as without prefetching). At
+    most ``depth + 1`` decoded frames are held; closing the generator cancels the reads not
+    yet started and waits for the one running.
+    """
+    from collections import deque
+    from concurrent.futures import ThreadPoolExecutor
+
+    from ..frame_sources import Frame
+
+    def read(p):
+        return encoder.load_image(p.load() if isinstance(p, Frame) else p)
+
+    it = iter(items)
+    pending: deque = deque()
+    with ThreadPoolExecutor(1, thread_name_prefix="fabplace-decode") as pool:
+        try:
+            while True:
+                while len(pending) <= depth:
+                    try:
+                        p = next(it)
+                    except StopIteration:
+                        break
+                    pending.append((p, pool.submit(read, p)))
+                if not pending:
+                    return
+                yield pending.popleft()
+        finally:
+            for _, future in pending:
+                future.cancel()
+
+
 def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool = True,
                   start: int = 0, on_bad_image: str = "error", skipped: dict | None = None,
-                  downscaled: list | None = None, encode_one=None) -> Iterable[tuple]:
+                  downscaled: list | None = None, encode_one=None, prefetch: int = 0) -> Iterable[tuple]:
     """Encode images one at a time, for :func:`run_frames` (nothing is kept afterwards).
 
     Each image is read once; its observation, local features and whole-image descriptor are
@@ -240,6 +277,10 @@ def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool 
         ``encode_one(encoder, source) -> (payload, features, image, info)``: what is made of
         one image (default: its observation bits and local features). The bad-image policy,
         the descriptor and the bookkeeping above are the same whatever it yields.
+    prefetch : int, default 0
+        Read (decode) this many images ahead in a background thread, so reading overlaps
+        encoding; 0 reads each image when it is encoded. The yields, the skipped images and
+        their reasons are the same either way (tests/test_prefetch.py).
 
     Yields
     ------
@@ -258,12 +299,22 @@ def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool 
 
     if on_bad_image not in BAD_IMAGE_POLICIES:
         raise ValueError(f"on_bad_image must be one of {BAD_IMAGE_POLICIES}, got {on_bad_image!r}")
-    for k, p in enumerate(itertools.islice(images, start, None)):
+    prefetch = int(prefetch)
+    if prefetch < 0:
+        raise ValueError(f"prefetch must be >= 0 images, got {prefetch}")
+    items = itertools.islice(images, start, None)
+    sources = _prefetched(encoder, items, prefetch) if prefetch else ((p, None) for p in items)
+    for k, (p, read) in enumerate(sources):
         frame = p if isinstance(p, Frame) else None
         try:
-            # a frame's pixels are decoded here, so a bad one meets the bad-image policy too
-            payload, feats, img, info = (encode_one or _observation_of)(
-                encoder, p if frame is None else frame.load())
+            # a frame's pixels are decoded here (or their read's error raised here, when it
+            # was read ahead), so a bad one meets the bad-image policy too
+            if read is None:
+                payload, feats, img, info = (encode_one or _observation_of)(
+                    encoder, p if frame is None else frame.load())
+            else:
+                img, info = read.result()  # the stored and working sizes of the file
+                payload, feats, img, _ = (encode_one or _observation_of)(encoder, img)
             desc = None if descriptor is None else descriptor.compute(descriptor_input(descriptor, img))
         except (FabplaceError, ValueError, cv2.error) as exc:
             reason = bad_image_reason(p if frame is None else frame.label, start + k, exc)

@@ -198,7 +198,7 @@ def run(args) -> int:
         from ...evaluation.online_adapt import encode_frame_parts as encode
     frames = encode(models.encoder, clock.watch_source(tracked(source.frames(skip=start)), skip=start),
                     descriptor=descriptor, features=gv, start=start, on_bad_image=args.on_bad_image,
-                    skipped=skipped, downscaled=downscaled)
+                    skipped=skipped, downscaled=downscaled, prefetch=cfg["image"]["prefetch"])
     results = run_frames(detector, clock.watch_results(frames), start=start, total=expected, results=results,
                          checkpoint_every=every, progress=not args.quiet,
                          on_checkpoint=clock.untimed(lambda det, res: save_run_checkpoint(

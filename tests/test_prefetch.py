@@ -1,0 +1,133 @@
+"""Reading frames ahead in a background thread (``encode_frames(prefetch=N)``, ``image.prefetch``).
+
+Prefetching moves only *when* an image is decoded: every yield, every skipped image and its
+reason, and the downscaled list must equal the run without it; the source is read at most
+N + 1 frames ahead of the consumer; closing the run early leaves no thread behind.
+"""
+from __future__ import annotations
+
+import csv
+import threading
+from importlib import resources
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fabplace.cli import main
+from fabplace.evaluation.protocol import encode_frames
+from fabplace.exceptions import ImageError
+from fabplace.frame_sources import FolderFrames
+from fabplace.training import load_models
+
+from helpers import demo_revisit_folder
+
+DEMO = Path(str(resources.files("fabplace") / "data" / "demo" / "images"))
+
+
+@pytest.fixture(scope="module")
+def encoder():
+    return load_models(None, "default").encoder
+
+
+def _folder_with_bad_images(tmp_path: Path) -> Path:
+    """Eight demo frames, one of them a big one (downscaled), with a corrupt and an empty file."""
+    import cv2
+
+    folder = tmp_path / "frames"
+    folder.mkdir()
+    paths = sorted(DEMO.glob("*.png"))[:8]
+    for p in paths:
+        (folder / p.name).symlink_to(p)
+    big = cv2.resize(cv2.imread(str(paths[0])), None, fx=8, fy=8)  # > image.max_side
+    cv2.imwrite(str(folder / (paths[2].stem + "_big.png")), big)
+    (folder / (paths[3].stem + "_corrupt.png")).write_bytes(b"\x89PNG not really")
+    (folder / (paths[5].stem + "_empty.png")).write_bytes(b"")
+    return folder
+
+
+def _encode_all(encoder, items, **kw):
+    skipped, downscaled = {}, []
+    out = list(encode_frames(encoder, items, skipped=skipped, downscaled=downscaled, **kw))
+    return out, skipped, downscaled
+
+
+def _same(a, b):
+    assert len(a) == len(b)
+    for (bits_a, feats_a, desc_a), (bits_b, feats_b, desc_b) in zip(a, b):
+        if bits_a is None:
+            assert bits_b is None and feats_b is None
+            continue
+        np.testing.assert_array_equal(bits_a, bits_b)
+        np.testing.assert_array_equal(feats_a.keypoints, feats_b.keypoints)
+        np.testing.assert_array_equal(feats_a.descriptors, feats_b.descriptors)
+        assert (desc_a is None) == (desc_b is None)
+
+
+@pytest.mark.parametrize("prefetch", [1, 3])
+@pytest.mark.parametrize("start", [0, 2])
+def test_prefetching_changes_no_yield_no_skip_and_no_reason(encoder, tmp_path, prefetch, start):
+    folder = _folder_with_bad_images(tmp_path)
+    paths = sorted(folder.iterdir())
+    plain = _encode_all(encoder, paths, on_bad_image="skip", start=start)
+    ahead = _encode_all(encoder, paths, on_bad_image="skip", start=start, prefetch=prefetch)
+    _same(plain[0], ahead[0])
+    assert plain[1] == ahead[1] and len(plain[1]) == 2  # the corrupt and the empty file
+    assert plain[2] == ahead[2] and len(plain[2]) == 1  # the big one was shrunk
+    # frames of a folder source (Frame objects, read through Frame.load) too
+    frames = list(FolderFrames(paths).frames())
+    _same(plain[0], _encode_all(encoder, frames, on_bad_image="skip", start=start, prefetch=prefetch)[0])
+
+
+def test_a_bad_image_read_ahead_raises_the_same_one_line_error(encoder, tmp_path):
+    folder = _folder_with_bad_images(tmp_path)
+    paths = sorted(folder.iterdir())
+    errors = []
+    for prefetch in (0, 2):
+        with pytest.raises(ImageError) as info:
+            list(encode_frames(encoder, paths, prefetch=prefetch))
+        errors.append(str(info.value))
+    assert errors[0] == errors[1] and "_corrupt.png" in errors[0] and "\n" not in errors[0]
+
+
+def test_the_source_is_read_at_most_prefetch_plus_one_frames_ahead(encoder):
+    paths = sorted(DEMO.glob("*.png"))[:10]
+    pulled = []
+
+    def source():
+        for p in paths:
+            pulled.append(p)
+            yield p
+
+    frames = encode_frames(encoder, source(), prefetch=2)
+    for k, _ in enumerate(frames):
+        assert len(pulled) <= k + 1 + 2
+    assert len(pulled) == len(paths)
+
+
+def test_closing_early_leaves_no_decoding_thread(encoder):
+    paths = sorted(DEMO.glob("*.png"))[:10]
+    frames = encode_frames(encoder, paths, prefetch=2)
+    next(frames)
+    assert any(t.name.startswith("fabplace-decode") for t in threading.enumerate())
+    frames.close()
+    assert not any(t.name.startswith("fabplace-decode") for t in threading.enumerate())
+
+
+def test_negative_prefetch_is_refused(encoder):
+    with pytest.raises(ValueError, match="prefetch"):
+        next(encode_frames(encoder, sorted(DEMO.glob("*.png"))[:2], prefetch=-1))
+
+
+def test_fabplace_run_gives_the_same_detections_with_and_without_prefetching(tmp_path):
+    (tmp_path / "frames").mkdir()
+    folder = demo_revisit_folder(tmp_path / "frames", 12)
+    rows = []
+    for prefetch in (0, 1):
+        out = tmp_path / f"out{prefetch}"
+        assert main(["run", str(folder), "--out", str(out), "-q", "--window", "3",
+                     "--set", f"image.prefetch={prefetch}"]) == 0
+        with open(out / "detections.csv") as f:
+            rows.append(list(csv.DictReader(f)))
+    assert rows[0] == rows[1] and len(rows[0]) == 24
+    assert any(r["accepted"] == "True" for r in rows[0])  # loop closures happened
