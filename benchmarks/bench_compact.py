@@ -16,7 +16,9 @@ median of ``--repeats`` runs, one thread:
   of clusters, its batched fine step (one distance call per searched cluster);
 - ``top3_per_query``: the same clusters as ``top3``, fine step one call per query
   (:func:`~fabplace.hierarchical.fine_step_per_query`, coarse step included): what batching saves;
-- ``auto``: the adaptive gap rule (``top_k="auto"``, ``--miss-rate``, calibrated on the map).
+- ``auto``: the adaptive gap rule (``top_k="auto"``, ``--miss-rate``), its ratio per query
+  from :func:`~fabplace.hierarchical.calibrate_gap_rule` (calibrated on the map's images as
+  they are and displaced by noise, binned by the distance to the nearest representative).
 
 For each: accuracy, accuracy / flat accuracy, recall of flat's answer, mean clusters searched,
 ms per query and time / flat time. The machine's load average goes into ``meta``.
@@ -107,7 +109,8 @@ def one_size(n, n_queries, repeats, miss_rate, seed):
     flat_s = statistics.median(times["flat"])
     row = {"n_map": n, "n_queries": n_queries, "n_clusters": cm.n_clusters, "dim": D,
            "kmeans_seconds": build_s, "auto_calibration_seconds": calib_s,
-           "gap_ratio": auto.gap_ratio, "miss_rate": miss_rate, "flat_accuracy": flat_acc,
+           "gap_ratio": auto.gap_ratio, "gap_rule_ratios": [float(r) for r in auto.gap_rule.ratios],
+           "miss_rate": miss_rate, "flat_accuracy": flat_acc,
            "flat_ms_per_query": 1e3 * flat_s / n_queries, "methods": {}}
     for name in methods:
         res = results[name]

@@ -293,3 +293,100 @@ def test_nearest_kernel_equals_numpy_brute_force(seed, d, duplicates):
         exact = cand[ref == ref.min()]
         if exact.size > 1 and np.ptp(ref[np.isin(cand, close)]) == 0:
             assert best_j[i] == exact.min()  # an exact tie goes to the smaller image
+
+
+# ------------------------------------------------------------------ the noise-aware gap rule
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), miss=st.floats(0.02, 0.5))
+def test_gap_rule_is_a_non_decreasing_step_function_meeting_its_miss_rate_on_its_pseudo_queries(seed, miss):
+    """Ratios >= 1, non-decreasing in the nearest-representative distance; re-drawing its own
+    noisy pseudo-queries (same seed), the match's cluster is searched for >= 1 - miss of them."""
+    from fabplace.hierarchical import calibrate_gap_rule
+    from fabplace.hierarchical.localizer import GAP_NOISE_LEVELS
+
+    X, _, labels, _ = clustered(seed, n=120, n_labels=6)
+    cm = CompactMap.from_labels(X, labels)
+    rule = calibrate_gap_rule(cm, miss_rate=miss, n_samples=1000, random_state=seed)
+    assert np.all(rule.ratios >= 1.0) and np.all(np.diff(rule.ratios) >= 0)
+    assert np.all(np.diff(rule.edges) > 0) and rule.ratios.size == rule.edges.size + 1
+    assert rule.max_ratio == rule.ratios[-1]
+    # a naive re-draw of the noisy levels (the leave-one-out level is checked above)
+    rng = np.random.default_rng(seed)
+    P = np.sort(rng.choice(cm.indices, size=min(1000, cm.indices.size), replace=False))
+    d_other = [np.min(np.delete(np.linalg.norm(X - X[p], axis=1), p)) for p in P]
+    s = np.median(d_other) / np.sqrt(X.shape[1])
+    hits = []
+    for level in GAP_NOISE_LEVELS:
+        if level == 0:
+            continue
+        Qn = X[P] + rng.normal(0.0, level * s, X[P].shape)
+        match = np.argmin(pairwise_distances(Qn, X), axis=1)
+        D_rep = pairwise_distances(Qn, cm.representatives)
+        ks = clusters_searched(D_rep, rule.ratios_for(D_rep.min(axis=1)))
+        for i in range(len(Qn)):
+            hits.append(cm.labels[match[i]] in np.argsort(D_rep[i], kind="stable")[:ks[i]])
+    # each bin holds >= 1 - miss of its pseudo-queries (the leave-one-out ones included), so
+    # the noisy ones alone may fall a little short; binning by quantiles keeps it close
+    assert np.mean(hits) >= 1.0 - miss - 0.1
+
+
+def test_gap_rule_searches_more_for_noisy_queries_and_keeps_more_of_flats_answers():
+    """Queries displaced by noise larger than the map's spacing: the leave-one-out ratio
+    (calibrate_gap_ratio) sends most to one cluster; the rule finds flat's answer more often."""
+    from fabplace.hierarchical import calibrate_gap_rule
+
+    rng = np.random.default_rng(5)
+    centres = rng.normal(size=(40, 16))
+    X = centres[rng.integers(0, 40, 4000)] + rng.normal(0.0, 0.35, (4000, 16))
+    Q = X[rng.choice(4000, 300, replace=False)] + rng.normal(0.0, 0.8, (300, 16))
+    from sklearn.cluster import KMeans
+
+    cm = CompactMap.from_labels(X, KMeans(63, n_init=1, random_state=0).fit(X).labels_)
+    flat = brute_force_localize(Q, X).map_index
+    D_rep = pairwise_distances(Q, cm.representatives)
+    found = {}
+    for name, ratio in (("scalar", calibrate_gap_ratio(cm)),
+                        ("rule", calibrate_gap_rule(cm).ratios_for(D_rep.min(axis=1)))):
+        ks = clusters_searched(D_rep, ratio)
+        found[name] = (np.mean(coarse_to_fine(cm, Q, D_rep, 1, n_search=ks).map_index == flat), ks.mean())
+    assert found["rule"][1] > found["scalar"][1]
+    assert found["rule"][0] > found["scalar"][0]
+    loc = HierarchicalLocalizer(cm, top_k="auto")  # the localizer uses the rule
+    np.testing.assert_array_equal(loc.localize(Q).map_index,
+                                  coarse_to_fine(cm, Q, D_rep, 1, n_search=clusters_searched(
+                                      D_rep, loc.gap_rule.ratios_for(D_rep.min(axis=1)))).map_index)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 10_000))
+def test_per_query_ratios_equal_the_scalar_rule_row_by_row(seed):
+    X, Q, labels, rng = clustered(seed)
+    cm = CompactMap.from_labels(X, labels)
+    D_rep = pairwise_distances(Q, cm.representatives)
+    ratios = 1.0 + rng.exponential(0.3, len(Q))
+    ratios[::7] = np.inf
+    ks = clusters_searched(D_rep, ratios)
+    for i in range(len(Q)):
+        assert ks[i] == clusters_searched(D_rep[i:i + 1], float(ratios[i]))[0]
+
+
+def test_gap_rule_edge_cases_and_errors():
+    from fabplace.hierarchical import calibrate_gap_rule
+
+    X, Q, labels, _ = clustered(23)
+    one = CompactMap.from_labels(X, np.zeros(len(X), dtype=int))
+    rule = calibrate_gap_rule(one)
+    assert rule.max_ratio == 1.0 and rule.edges.size == 0
+    cm = CompactMap.from_labels(X, labels)
+    a, b = calibrate_gap_rule(cm, random_state=3), calibrate_gap_rule(cm, random_state=3)
+    np.testing.assert_array_equal(a.ratios, b.ratios)
+    np.testing.assert_array_equal(a.edges, b.edges)
+    for kw, match in (({"miss_rate": 1.0}, "miss_rate"), ({"n_samples": 0}, "n_samples"),
+                      ({"n_bins": 0}, "n_bins"), ({"noise_levels": []}, "noise_levels"),
+                      ({"noise_levels": [0.0, -1.0]}, "noise_levels")):
+        with pytest.raises(ValueError, match=match):
+            calibrate_gap_rule(cm, **kw)
+    with pytest.raises(ValueError, match="one per query"):
+        clusters_searched(np.ones((2, 3)), np.ones(3))
+    with pytest.raises(ValueError, match="ratio"):
+        clusters_searched(np.ones((2, 3)), np.array([1.0, 0.5]))

@@ -494,6 +494,9 @@ def evaluate_compact(split: LocalizationSplit, map_descriptors, query_descriptor
         "protocol": split.protocol, "tolerance": split.tolerance,
         "n_map": n_map, "n_query": len(split.query_images), "top_k": top_k if top_k == "auto" else int(top_k),
         "miss_rate": float(miss_rate) if top_k == "auto" else None, "gap_ratio": loc.gap_ratio,
+        # the per-query ratios: bin edges of the nearest-representative distance, ratio per bin
+        "gap_rule": None if loc.gap_rule is None else {
+            "edges": [float(e) for e in loc.gap_rule.edges], "ratios": [float(r) for r in loc.gap_rule.ratios]},
         "clusters_searched_mean": float(searched.mean()) if len(hier) else 0.0,
         "clusters_searched_max": int(searched.max()) if len(hier) else 0,
         "accuracy": acc,

@@ -102,25 +102,29 @@ def clusters_searched(D_rep, ratio) -> np.ndarray:
     ----------
     D_rep : ndarray of float, shape (n_q, n_c)
         Query-representative distances (n_c >= 1).
-    ratio : float >= 1
-        From :func:`calibrate_gap_ratio` (inf searches every cluster).
+    ratio : float >= 1, or ndarray of float >= 1, shape (n_q,)
+        From :func:`calibrate_gap_ratio`, or one per query from :meth:`GapRule.ratios`
+        (inf searches every cluster).
 
     Returns
     -------
     ndarray of int64, shape (n_q,)
     """
-    ratio = float(ratio)
-    if not ratio >= 1.0:
-        raise ValueError(f"ratio must be >= 1 (or inf); got {ratio!r}")
     D = np.asarray(D_rep, dtype=np.float64)
     if D.ndim != 2 or D.shape[1] == 0:
         raise ValueError(f"D_rep must have shape (n_q, n_c) with n_c >= 1; got {D.shape}")
+    r = np.asarray(ratio, dtype=np.float64)
+    if r.ndim > 1 or (r.ndim == 1 and r.shape != (D.shape[0],)):
+        raise ValueError(f"ratio must be a number or one per query ({D.shape[0]},); got shape {r.shape}")
+    if not np.all(r >= 1.0):
+        raise ValueError(f"ratio must be >= 1 (or inf); got {ratio!r}")
     if D.shape[0] == 0:
         return np.zeros(0, dtype=np.int64)
     d1 = D.min(axis=1, keepdims=True)
-    if np.isinf(ratio):
-        return np.full(D.shape[0], D.shape[1], dtype=np.int64)
-    return np.count_nonzero(D <= ratio * d1, axis=1).astype(np.int64).clip(1, None)
+    r = np.broadcast_to(r, (D.shape[0],))[:, None]
+    with np.errstate(invalid="ignore"):  # inf * 0 (a query on a representative): search all
+        bound = np.where(np.isinf(r), np.inf, r * d1)
+    return np.count_nonzero(D <= bound, axis=1).astype(np.int64).clip(1, None)
 
 
 def calibrate_gap_ratio(cm: CompactMap, *, miss_rate=0.1, n_samples=500, random_state=0) -> float:
@@ -162,19 +166,8 @@ def calibrate_gap_ratio(cm: CompactMap, *, miss_rate=0.1, n_samples=500, random_
     rng = np.random.default_rng(random_state)
     m = min(int(n_samples), assigned.size)
     P = np.sort(rng.choice(assigned, size=m, replace=False))
-    X = cm.descriptors
-    XP = X[P]
-    match = _nearest_other(XP, P, X, assigned, cm.metric)
-    D_rep = pairwise_distances(XP, cm.representatives, cm.metric)
-    # leave-one-out: the pseudo-query's own representative without it
-    own = cm.labels[P]
-    n_own = cm.cluster_sizes[own]
+    D_rep, match = _leave_one_out_pseudo_queries(cm, P, cm.descriptors[P])
     rows = np.arange(m)
-    multi = n_own > 1
-    loo = (cm.representatives[own[multi]] * n_own[multi, None] - XP[multi]) / (n_own[multi, None] - 1)
-    D_rep[rows[multi], own[multi]] = np.diagonal(pairwise_distances(XP[multi], loo, cm.metric)) \
-        if multi.any() else np.zeros(0)
-    D_rep[rows[~multi], own[~multi]] = np.inf  # a singleton without its image is empty
     d1 = D_rep.min(axis=1)
     d_match = D_rep[rows, cm.labels[match]]
     with np.errstate(divide="ignore", invalid="ignore"):
@@ -182,6 +175,146 @@ def calibrate_gap_ratio(cm: CompactMap, *, miss_rate=0.1, n_samples=500, random_
     q = float(np.quantile(ratio, 1.0 - miss_rate, method="higher"))
     logger.debug("gap ratio %.4g from %d pseudo-queries (miss rate %.3g)", q, m, miss_rate)
     return max(q, 1.0)
+
+
+#: Noise levels of :func:`calibrate_gap_rule`'s pseudo-queries, in units of the map's own
+#: neighbour spacing per dimension (0 = the leave-one-out pseudo-queries of
+#: :func:`calibrate_gap_ratio`): a revisit is rarely as close to its match as two
+#: neighbouring map images are, and up to four times farther covers queries for which flat
+#: search itself mostly fails (synthetic 100k: 20 % of those find their source).
+GAP_NOISE_LEVELS = (0.0, 1.0, 2.0, 4.0)
+#: Bins of the nearest-representative distance over which the ratio is calibrated.
+GAP_BINS = 8
+
+
+@dataclass(frozen=True)
+class GapRule:
+    """The gap ratio as a function of a query's distance to its nearest representative.
+
+    Query i uses ``ratios[searchsorted(edges, d1_i)]``: a query far from every representative
+    (a noisy revisit, a changed scene) gets the ratio calibrated on pseudo-queries as far,
+    one close to the map the ratio of the map's own images.
+
+    Attributes
+    ----------
+    edges : ndarray of float, shape (n_bins - 1,)
+        Increasing bin edges of the nearest-representative distance.
+    ratios : ndarray of float, shape (n_bins,)
+        Gap ratio per bin, >= 1 and non-decreasing (a farther query never searches fewer
+        clusters for the same distances).
+    """
+
+    edges: np.ndarray
+    ratios: np.ndarray
+
+    def ratios_for(self, d1) -> np.ndarray:
+        """Per-query gap ratios for nearest-representative distances ``d1`` (n_q,)."""
+        return self.ratios[np.searchsorted(self.edges, np.asarray(d1, dtype=np.float64))]
+
+    @property
+    def max_ratio(self) -> float:
+        """The largest ratio (what the farthest queries use)."""
+        return float(self.ratios[-1])
+
+
+def calibrate_gap_rule(cm: CompactMap, *, miss_rate=0.1, n_samples=500, random_state=0,
+                       noise_levels=GAP_NOISE_LEVELS, n_bins=GAP_BINS) -> GapRule:
+    """Gap ratios of :func:`clusters_searched` calibrated on pseudo-queries of several noise levels.
+
+    :func:`calibrate_gap_ratio` samples the map's own images: their nearest other image is
+    nearly always in their own, nearest cluster, so its ratio is often 1 and a query
+    noisier than the map's neighbours (every revisit under other light or weather) searches
+    one cluster and misses its match more often than ``miss_rate``. Here the sampled images
+    are also displaced by isotropic Gaussian noise of ``level * s`` per dimension, ``s`` the
+    median distance from a sampled image to its nearest other image over sqrt(D), and their
+    match is then their nearest map image (flat search's answer, which the fine step should
+    reproduce). The pooled pseudo-queries are binned by their distance to the nearest
+    representative, the one thing known of a real query before the fine step; each bin's
+    ratio is the ``1 - miss_rate`` quantile of the ratios its pseudo-queries need.
+
+    Parameters
+    ----------
+    cm : CompactMap
+    miss_rate : float in (0, 1), default=0.1
+    n_samples : int >= 1, default=500
+        Map images sampled (each used at every noise level).
+    random_state : int, Generator or None, default=0
+    noise_levels : sequence of float >= 0, default :data:`GAP_NOISE_LEVELS`
+        0 stands for the leave-one-out pseudo-queries of :func:`calibrate_gap_ratio`.
+    n_bins : int >= 1, default :data:`GAP_BINS`
+
+    Returns
+    -------
+    GapRule
+        One bin of ratio 1 for a map with one cluster or one assigned image.
+    """
+    miss_rate = float(miss_rate)
+    if not 0.0 < miss_rate < 1.0:
+        raise ValueError(f"miss_rate must be in (0, 1); got {miss_rate!r}")
+    for name, v, low in (("n_samples", n_samples, 1), ("n_bins", n_bins, 1)):
+        if isinstance(v, (bool, np.bool_)) or not isinstance(v, numbers.Integral) or v < low:
+            raise ValueError(f"{name} must be an integer >= {low}; got {v!r}")
+    levels = np.asarray(noise_levels, dtype=np.float64)
+    if levels.ndim != 1 or levels.size == 0 or not np.all(np.isfinite(levels) & (levels >= 0)):
+        raise ValueError(f"noise_levels must be a non-empty sequence of finite values >= 0; got {noise_levels!r}")
+    assigned = cm.indices
+    if cm.n_clusters == 1 or assigned.size < 2:
+        return GapRule(np.zeros(0), np.ones(1))
+    rng = np.random.default_rng(random_state)
+    m = min(int(n_samples), assigned.size)
+    P = np.sort(rng.choice(assigned, size=m, replace=False))
+    X = cm.descriptors
+    XP = X[P]
+    rows = np.arange(m)
+    t_all, need_all = [], []
+    spacing = None
+    for level in levels:
+        if level == 0.0:
+            D_rep, match = _leave_one_out_pseudo_queries(cm, P, XP)
+        else:
+            if spacing is None:
+                nearest = _nearest_other(XP, P, X, assigned, cm.metric)
+                spacing = float(np.median(np.linalg.norm(X[nearest] - XP, axis=1))) / np.sqrt(X.shape[1])
+            Qn = XP + rng.normal(0.0, level * spacing, XP.shape)
+            match = _nearest_other(Qn, np.full(m, -1), X, assigned, cm.metric)  # nothing excluded
+            D_rep = pairwise_distances(Qn, cm.representatives, cm.metric)
+        d1 = D_rep.min(axis=1)
+        d_match = D_rep[rows, cm.labels[match]]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            need = np.where(d_match <= d1, 1.0, d_match / d1)
+        t_all.append(d1)
+        need_all.append(need)
+    t = np.concatenate(t_all)
+    need = np.concatenate(need_all)
+    k = int(min(n_bins, max(1, t.size // 50)))  # >= 50 pseudo-queries per bin
+    edges = np.unique(np.quantile(t, np.linspace(0.0, 1.0, k + 1)[1:-1])) if k > 1 else np.zeros(0)
+    bins = np.searchsorted(edges, t)
+    ratios = np.ones(edges.size + 1)
+    for b in range(edges.size + 1):
+        inside = need[bins == b]
+        if inside.size:
+            ratios[b] = max(1.0, float(np.quantile(inside, 1.0 - miss_rate, method="higher")))
+    ratios = np.maximum.accumulate(ratios)
+    logger.debug("gap rule from %d pseudo-queries (miss rate %.3g): edges %s ratios %s",
+                 t.size, miss_rate, np.round(edges, 4), np.round(ratios, 4))
+    return GapRule(edges, ratios)
+
+
+def _leave_one_out_pseudo_queries(cm: CompactMap, P, XP):
+    """(D_rep, match) of map images ``P`` (descriptors ``XP``) standing in for queries: each
+    one's nearest other map image, and its distances to the representatives with its own
+    cluster's recomputed without it (a query is not in the map)."""
+    match = _nearest_other(XP, P, cm.descriptors, cm.indices, cm.metric)
+    D_rep = pairwise_distances(XP, cm.representatives, cm.metric)
+    own = cm.labels[P]
+    n_own = cm.cluster_sizes[own]
+    rows = np.arange(P.size)
+    multi = n_own > 1
+    loo = (cm.representatives[own[multi]] * n_own[multi, None] - XP[multi]) / (n_own[multi, None] - 1)
+    D_rep[rows[multi], own[multi]] = np.diagonal(pairwise_distances(XP[multi], loo, cm.metric)) \
+        if multi.any() else np.zeros(0)
+    D_rep[rows[~multi], own[~multi]] = np.inf  # a singleton without its image is empty
+    return D_rep, match
 
 
 def _nearest_other(XP, P, X, assigned, metric, block=2_000_000):
@@ -356,11 +489,11 @@ class HierarchicalLocalizer:
     top_k : int >= 1 or "auto", default=1
         Number of nearest clusters searched in the fine step (clipped to n_c; top_k = n_c
         searches every assigned image, i.e. brute force over them). "auto": an adaptive
-        number per query, the gap rule of :func:`clusters_searched` with the ratio of
-        :func:`calibrate_gap_ratio` (computed once, from the map).
+        number per query, the gap rule of :func:`clusters_searched` with per-query ratios
+        from :func:`calibrate_gap_rule` (computed once, from the map).
     miss_rate : float in (0, 1), default=0.1
-        With "auto": the target fraction of the map's own images (as leave-one-out
-        pseudo-queries) whose nearest other image lies in an unsearched cluster.
+        With "auto": the target fraction of pseudo-queries (the map's own images, as they are
+        and displaced by noise) whose match lies in an unsearched cluster.
     n_calibration : int >= 1, default=500
         With "auto": map images used as pseudo-queries.
     random_state : int, Generator or None, default=0
@@ -368,8 +501,10 @@ class HierarchicalLocalizer:
 
     Attributes
     ----------
+    gap_rule : GapRule or None
+        The calibrated ratios ("auto"), else None.
     gap_ratio : float or None
-        The calibrated ratio ("auto"), else None.
+        ``gap_rule.max_ratio``: the ratio of the queries farthest from the map ("auto").
 
     Notes
     -----
@@ -386,10 +521,11 @@ class HierarchicalLocalizer:
         self.compact_map = compact_map
         self.adaptive = isinstance(top_k, str) and top_k == "auto"
         self.top_k = "auto" if self.adaptive else check_top_k(top_k)
-        self.gap_ratio = None
+        self.gap_rule = self.gap_ratio = None
         if self.adaptive:
-            self.gap_ratio = calibrate_gap_ratio(compact_map, miss_rate=miss_rate,
-                                                 n_samples=n_calibration, random_state=random_state)
+            self.gap_rule = calibrate_gap_rule(compact_map, miss_rate=miss_rate,
+                                               n_samples=n_calibration, random_state=random_state)
+            self.gap_ratio = self.gap_rule.max_ratio
         self._members = _sorted_members(compact_map)
 
     def __repr__(self) -> str:
@@ -413,7 +549,8 @@ class HierarchicalLocalizer:
         Q = as_descriptors(Q, "Q", n_features=cm.n_features, allow_empty=True)
         D_rep = pairwise_distances(Q, cm.representatives, cm.metric)
         if self.adaptive:
-            ks = clusters_searched(D_rep, self.gap_ratio) if Q.shape[0] else None
+            ks = (clusters_searched(D_rep, self.gap_rule.ratios_for(D_rep.min(axis=1)))
+                  if Q.shape[0] else None)
             return coarse_to_fine(cm, Q, D_rep, 1, n_search=ks, members=self._members)
         return coarse_to_fine(cm, Q, D_rep, self.top_k, members=self._members)
 
