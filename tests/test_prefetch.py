@@ -105,13 +105,31 @@ def test_the_source_is_read_at_most_prefetch_plus_one_frames_ahead(encoder):
     assert len(pulled) == len(paths)
 
 
+def _decoding_threads():
+    return {t for t in threading.enumerate() if t.name.startswith("fabplace-decode")}
+
+
 def test_closing_early_leaves_no_decoding_thread(encoder):
     paths = sorted(DEMO.glob("*.png"))[:10]
+    before = _decoding_threads()
     frames = encode_frames(encoder, paths, prefetch=2)
     next(frames)
-    assert any(t.name.startswith("fabplace-decode") for t in threading.enumerate())
+    ours = _decoding_threads() - before
+    assert ours
     frames.close()
-    assert not any(t.name.startswith("fabplace-decode") for t in threading.enumerate())
+    assert not any(t.is_alive() for t in ours)
+
+
+def test_an_error_ends_the_decoding_thread_even_while_its_traceback_is_kept(encoder, tmp_path):
+    """The caller keeping the exception (pytest's ExceptionInfo, a logged traceback) keeps the
+    generator's frame alive; the read-ahead thread must end with the error all the same."""
+    paths = sorted(_folder_with_bad_images(tmp_path).iterdir())
+    before = _decoding_threads()
+    with pytest.raises(ImageError) as kept:
+        for _ in encode_frames(encoder, paths, prefetch=2):
+            ours = _decoding_threads() - before
+    assert ours and kept.value is not None
+    assert not any(t.is_alive() for t in ours)
 
 
 def test_negative_prefetch_is_refused(encoder):

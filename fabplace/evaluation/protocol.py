@@ -304,30 +304,36 @@ def encode_frames(encoder, images: Sequence, *, descriptor=None, features: bool 
         raise ValueError(f"prefetch must be >= 0 images, got {prefetch}")
     items = itertools.islice(images, start, None)
     sources = _prefetched(encoder, items, prefetch) if prefetch else ((p, None) for p in items)
-    for k, (p, read) in enumerate(sources):
-        frame = p if isinstance(p, Frame) else None
-        try:
-            # a frame's pixels are decoded here (or their read's error raised here, when it
-            # was read ahead), so a bad one meets the bad-image policy too
-            if read is None:
-                payload, feats, img, info = (encode_one or _observation_of)(
-                    encoder, p if frame is None else frame.load())
-            else:
-                img, info = read.result()  # the stored and working sizes of the file
-                payload, feats, img, _ = (encode_one or _observation_of)(encoder, img)
-            desc = None if descriptor is None else descriptor.compute(descriptor_input(descriptor, img))
-        except (FabplaceError, ValueError, cv2.error) as exc:
-            reason = bad_image_reason(p if frame is None else frame.label, start + k, exc)
-            if on_bad_image == "error":
-                raise ImageError(reason) from exc
-            logger.warning("skipping a bad image: %s", reason)
-            if skipped is not None:
-                skipped[start + k] = reason
-            yield None, None, None
-            continue
-        if downscaled is not None and info.downscaled:
-            downscaled.append(start + k)
-        yield payload, (feats if features else None), desc
+    try:
+        for k, (p, read) in enumerate(sources):
+            frame = p if isinstance(p, Frame) else None
+            try:
+                # a frame's pixels are decoded here (or their read's error raised here, when it
+                # was read ahead), so a bad one meets the bad-image policy too
+                if read is None:
+                    payload, feats, img, info = (encode_one or _observation_of)(
+                        encoder, p if frame is None else frame.load())
+                else:
+                    img, info = read.result()  # the stored and working sizes of the file
+                    payload, feats, img, _ = (encode_one or _observation_of)(encoder, img)
+                desc = None if descriptor is None else descriptor.compute(descriptor_input(descriptor, img))
+            except (FabplaceError, ValueError, cv2.error) as exc:
+                reason = bad_image_reason(p if frame is None else frame.label, start + k, exc)
+                if on_bad_image == "error":
+                    raise ImageError(reason) from exc
+                logger.warning("skipping a bad image: %s", reason)
+                if skipped is not None:
+                    skipped[start + k] = reason
+                yield None, None, None
+                continue
+            if downscaled is not None and info.downscaled:
+                downscaled.append(start + k)
+            yield payload, (feats if features else None), desc
+    finally:
+        # an error or an early close ends the read-ahead thread now, not when the
+        # generator is collected (a traceback kept by the caller would keep it alive)
+        if prefetch:
+            sources.close()
 
 
 def run_frames(
