@@ -482,3 +482,10 @@ def test_chromium_requests_nothing_beyond_the_report_folder(corridor, tmp_path):
     jobs = [e["params"] for e in log["events"] if e["type"] == start and "url" in e.get("params", {})]
     for_page = [j for j in jobs if "127.0.0.1" in j.get("network_isolation_key", "")]
     assert for_page and all(j["url"].startswith(f"http://127.0.0.1:{port}/") for j in for_page), for_page
+
+
+def test_report_cells_write_huge_numbers_in_scientific_notation():
+    from fabplace.evaluation.html_report import _fmt
+
+    assert _fmt(5.966e66) == "5.97e+66" and _fmt(1234.4) == "1234" and _fmt(0.12345) == "0.123"
+    assert _fmt(float("inf")) == "∞" and _fmt(3) == "3"

@@ -163,3 +163,12 @@ def test_markdown_table():
     assert text.split("\n")[2] == "| 12.3% |"
     assert markdown_table([]) == ""
     assert markdown_table([], columns=["a"]).strip().split("\n") == ["| a |", "|---|"]
+
+
+def test_markdown_table_writes_huge_floats_in_scientific_notation():
+    """A sequence score's confidence ratio can be 1e195: three significant digits, not 196."""
+    from fabplace.evaluation.report import markdown_table
+
+    table = markdown_table([{"big": 5.966e66, "small": 0.5, "edge": 999_999.5, "neg": -2.5e7, "inf": float("inf")}])
+    row = table.splitlines()[2]
+    assert "| 5.97e+66 | 0.500 | 999999.500 | -2.5e+07 | inf |" == row

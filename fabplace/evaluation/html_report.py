@@ -298,6 +298,8 @@ def _fmt(v) -> str:
         return "n/a"
     if math.isinf(x):
         return "∞" if x > 0 else "−∞"
+    if abs(x) >= 1e6:  # a sequence score's confidence ratio can be 1e195
+        return f"{x:.3g}"
     return f"{x:.3f}" if abs(x) < 1000 else f"{x:.0f}"
 
 

@@ -98,6 +98,10 @@ def write_csv(path: str | os.PathLike, rows: Iterable[Mapping[str, Any]],
     return atomic_write_text(path, buf.getvalue())
 
 
+#: Floats at least this large are written in scientific notation (3 significant digits).
+_SCIENTIFIC_FROM = 1e6
+
+
 def _is_number(v: Any) -> bool:
     return isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
 
@@ -112,7 +116,8 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | N
     columns : sequence of str, optional
         Column order; default: keys in order of first appearance.
     floatfmt : str, default ".3f"
-        Format spec for floats; NaN prints as ``n/a``, integers unchanged.
+        Format spec for floats; NaN prints as ``n/a``, magnitudes of 1e6 and more as ``.3g``
+        (e.g. ``5.97e+66``), integers unchanged.
 
     Returns
     -------
@@ -130,7 +135,10 @@ def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str] | N
             return ""
         if isinstance(v, (float, np.floating)):
             x = float(v)
-            return "n/a" if math.isnan(x) else format(x, floatfmt)
+            if math.isnan(x):
+                return "n/a"
+            # a confidence ratio of a sequence score can be 1e195: 196 digits say nothing
+            return format(x, ".3g") if math.isfinite(x) and abs(x) >= _SCIENTIFIC_FROM else format(x, floatfmt)
         if isinstance(v, (np.integer, np.bool_)):
             v = v.item()
         return str(v).replace("|", "\\|").replace("\n", " ")
