@@ -102,7 +102,7 @@ def run(paths, *, lazy: bool, min_inliers: int, variant: str = "fabmap1"):
     loop_closure.verify_candidates, geometry.ratio_matches_hamming = verify, match
     rows = {s: [] for s in STAGES}
     total, after_decode, images, n_accepted = [], [], [], 0
-    bare, bare_seconds = opencv_detector(enc.extractor), []
+    bare, bare_seconds, prep_seconds = opencv_detector(enc.extractor), [], []
     try:
         # warm-up (numba compilation or cache load, OpenCV buffers) on a throwaway detector
         warm = build_detector(build_fabmap(models.tree, cfg, models.training_observations), cfg)
@@ -135,10 +135,12 @@ def run(paths, *, lazy: bool, min_inliers: int, variant: str = "fabmap1"):
             images.append(img)
             # the baseline interleaved: OpenCV alone on this frame's pixels, right after it,
             # so a change in the host's speed during the run moves both sides alike
-            grey = detector_input(enc.extractor, img)
             t5 = time.perf_counter()
+            grey = detector_input(enc.extractor, img)  # OpenCV's grey conversion and upsample
+            t6 = time.perf_counter()
             bare.detectAndCompute(grey, None)
-            bare_seconds.append(time.perf_counter() - t5)
+            bare_seconds.append(time.perf_counter() - t6)
+            prep_seconds.append(t6 - t5)
     finally:
         loop_closure.verify_candidates, geometry.ratio_matches_hamming = verify.fn, real_match
     # baselines, same run, same frames: OpenCV's extraction alone, OpenCV's matcher
@@ -173,6 +175,11 @@ def run(paths, *, lazy: bool, min_inliers: int, variant: str = "fabmap1"):
         "interleaved_extract_ms_median": float(1e3 * np.median(bare_seconds)),
         "end_to_end_over_interleaved_extract": float(np.median(total) / np.median(bare_seconds)),
         "without_decode_over_interleaved_extract": float(np.median(after_decode) / np.median(bare_seconds)),
+        # the baseline counting OpenCV's own grey conversion and 2x upsample too (cvtColor +
+        # resize: what OpenCV alone does to extract ORB at this setting from the RGB frame)
+        "interleaved_prep_ms_median": float(1e3 * np.median(prep_seconds)),
+        "without_decode_over_interleaved_prep_and_extract": float(
+            np.median(after_decode) / np.median(np.add(bare_seconds, prep_seconds))),
         "n_verified_pairs": len(pairs),
         "match_pairs_timed": len(ocv),
         "match_ms_median": float(1e3 * np.median(ours)) if ours else None,
@@ -212,7 +219,9 @@ def main(argv=None):
               f"without decoding {r['without_decode_ms_median']:.3f} ms = {r['without_decode_over_extract']:.2f}")
         print(f"  OpenCV ORB extraction interleaved (each frame right after its pipeline): median "
               f"{r['interleaved_extract_ms_median']:.3f} ms -> end to end {r['end_to_end_over_interleaved_extract']:.2f}, "
-              f"without decoding {r['without_decode_over_interleaved_extract']:.2f}")
+              f"without decoding {r['without_decode_over_interleaved_extract']:.2f}; with OpenCV's grey + upsample "
+              f"({r['interleaved_prep_ms_median']:.3f} ms) in the baseline "
+              f"{r['without_decode_over_interleaved_prep_and_extract']:.2f}")
         if r["match_ms_median"] is not None:
             print(f"  ratio-test matching: {r['match_ms_median']:.3f} ms vs OpenCV knnMatch "
                   f"{r['opencv_knnmatch_ms_median']:.3f} ms ({r['match_speedup_vs_opencv']:.1f}x)")
