@@ -201,3 +201,53 @@ def test_timing_summary_of_no_frame_is_empty_not_nan():
     s = timing_summary([], [])
     assert s["frames_per_second"] is None and s["ms_per_frame"] == {"median": None, "mean": None}
     json.dumps(s, allow_nan=False)
+
+
+@settings(max_examples=40, deadline=None)
+@given(n=st.integers(1, 300), n_sample=st.integers(1, 40), known=st.booleans())
+def test_the_interleaved_baseline_times_each_sampled_frame_right_after_it(n, n_sample, known):
+    """With ``baseline``, each sampled frame is timed once its own result has been taken and
+    before the next frame is asked for; only seconds are kept, over the same sample."""
+    events = []
+    plain = FrameClock(lambda frame: frame, total=n if known else None, n_sample=n_sample)
+    _drive(plain, n)
+
+    def baseline(image):
+        events.append(("baseline", image))
+        return 0.001 * int(image[5:])
+
+    clock = FrameClock(lambda frame: frame, total=n if known else None, n_sample=n_sample, baseline=baseline)
+    source = clock.watch_source(f"frame{k}" for k in range(n))
+
+    def encoded():
+        for k, frame in enumerate(source):
+            events.append(("asked", frame))
+            yield np.ones(1), None, None
+
+    for k, _ in enumerate(clock.watch_results(encoded())):
+        events.append(("done", f"frame{k}"))
+    assert clock.sample == {}
+    assert sorted(clock.baseline_seconds) == sorted(plain.sample)  # the same frames
+    assert all(clock.baseline_seconds[k] == 0.001 * k for k in clock.baseline_seconds)
+    for i, (what, frame) in enumerate(events):
+        if what == "baseline":  # after the frame's result, before the next frame was asked for
+            assert events[i - 1] == ("done", frame)
+            assert i + 1 == len(events) or events[i + 1][0] == "asked"
+
+
+def test_extraction_timer_times_opencv_alone_after_one_warm_up(monkeypatch):
+    calls = []
+    timer = frame_timing.ExtractionTimer(make_extractor("orb", n_features=50))
+    real = timer.detector
+
+    class Spy:
+        def detectAndCompute(self, grey, mask):
+            calls.append(grey.shape)
+            return real.detectAndCompute(grey, mask)
+
+    timer.detector = Spy()
+    image = np.random.default_rng(0).integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    seconds = [timer(image), timer(image)]
+    assert all(s > 0 for s in seconds)
+    assert len(calls) == 3  # one warm-up, then one timed call each
+    assert calls[0] == frame_timing.detector_input(timer.extractor, image).shape

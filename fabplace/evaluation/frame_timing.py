@@ -4,7 +4,8 @@
 time of every frame (decode + encode + FAB-MAP + verification, the detector's whole
 ``process``), and, measured in the same run, the time OpenCV alone takes to detect and describe
 the keypoints of a bounded, evenly spaced sample of the same frames with the same detector at
-the same working resolution. Their ratio says how much the place recognition costs on top of
+the same working resolution, each sampled frame right after its own pipeline
+(:class:`ExtractionTimer`). Their ratio says how much the place recognition costs on top of
 the feature extraction any visual pipeline pays anyway.
 
 :class:`FrameClock` watches the two ends of the lazy frame pipeline of
@@ -25,7 +26,8 @@ from ..images import to_grey
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["DEFAULT_SAMPLE", "FrameClock", "opencv_detector", "time_extraction", "timing_summary"]
+__all__ = ["DEFAULT_SAMPLE", "ExtractionTimer", "FrameClock", "opencv_detector", "time_extraction",
+           "timing_summary"]
 
 #: Frames of the extraction-only sample (at most): enough for a stable median, a bounded cost.
 DEFAULT_SAMPLE = 50
@@ -116,6 +118,33 @@ def time_extraction(extractor, images: Iterable[np.ndarray]) -> np.ndarray:
     return out
 
 
+class ExtractionTimer:
+    """Seconds OpenCV alone takes to detect and describe one image, as :func:`time_extraction`.
+
+    One bare detector serves every call; the first call also runs it once untimed (its first
+    run allocates the pyramid buffers).
+
+    Parameters
+    ----------
+    extractor : SiftExtractor or OrbExtractor
+    """
+
+    def __init__(self, extractor):
+        self.extractor = extractor
+        self.detector = opencv_detector(extractor)
+        self._warm = False
+
+    def __call__(self, image: np.ndarray) -> float:
+        """Seconds of ``detectAndCompute`` on ``image`` (grey conversion and upsample untimed)."""
+        grey = detector_input(self.extractor, image)
+        if not self._warm:
+            self.detector.detectAndCompute(grey, None)
+            self._warm = True
+        t0 = time.perf_counter()
+        self.detector.detectAndCompute(grey, None)
+        return time.perf_counter() - t0
+
+
 class FrameClock:
     """Times the frames of one online run and keeps an evenly spaced sample of them.
 
@@ -131,19 +160,30 @@ class FrameClock:
         stays evenly spaced and bounded on a stream of any length.
     n_sample : int, default :data:`DEFAULT_SAMPLE`
         At most this many frames are kept (each as its working-resolution pixels).
+    baseline : callable, optional
+        ``baseline(image) -> seconds`` (e.g. an :class:`ExtractionTimer`): each sampled frame
+        is timed by it at once, right after the frame's own pipeline and outside its timed
+        window, and only the seconds are kept (``baseline_seconds``), not the pixels. The two
+        figures are then taken under the same host load: between an online pass and a
+        baseline pass after it the host's speed drifted by 20-40 % here.
 
     Attributes
     ----------
     seconds : list of float
         End-to-end seconds of each frame the detector processed (skipped frames excluded).
     sample : dict of int to ndarray
-        Frame number (0 = this run's first) -> working-resolution pixels.
+        Frame number (0 = this run's first) -> working-resolution pixels (without ``baseline``).
+    baseline_seconds : dict of int to float
+        Frame number -> ``baseline``'s seconds (with ``baseline``).
     """
 
-    def __init__(self, load: Callable, *, total: int | None = None, n_sample: int = DEFAULT_SAMPLE):
+    def __init__(self, load: Callable, *, total: int | None = None, n_sample: int = DEFAULT_SAMPLE,
+                 baseline: Callable | None = None):
         if int(n_sample) < 1:
             raise ValueError(f"n_sample must be >= 1 frame, got {n_sample}")
         self.load = load
+        self.baseline = baseline
+        self.baseline_seconds: dict[int, float] = {}
         self.n_sample = int(n_sample)
         self.total = None if total is None or int(total) <= 0 else int(total)
         self._wanted = (None if self.total is None else
@@ -217,12 +257,17 @@ class FrameClock:
         if frame is None or not self._wants(k):  # the stride may have grown since it was seen
             return
         try:
-            self.sample[k] = self.load(frame)
+            image = self.load(frame)
+            if self.baseline is None:
+                self.sample[k] = image
+            else:  # timed now, right after the frame's own pipeline; the pixels are dropped
+                self.baseline_seconds[k] = float(self.baseline(image))
         except Exception as exc:  # the run already encoded it; a baseline frame less is no error
             logger.warning("extraction baseline: frame %d could not be re-read (%s)", k, exc)
-        if self._wanted is None and len(self.sample) > self.n_sample:
+        if self._wanted is None and len(self.sample) + len(self.baseline_seconds) > self.n_sample:
             self.stride *= 2
             self.sample = {j: img for j, img in self.sample.items() if j % self.stride == 0}
+            self.baseline_seconds = {j: t for j, t in self.baseline_seconds.items() if j % self.stride == 0}
             self._pending = {j: f for j, f in self._pending.items() if j % self.stride == 0}
 
 

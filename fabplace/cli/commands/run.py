@@ -184,14 +184,16 @@ def run(args) -> int:
             stamps.append(frame.timestamp)
             yield frame
 
-    from ...evaluation.frame_timing import FrameClock, time_extraction, timing_summary
+    from ...evaluation.frame_timing import ExtractionTimer, FrameClock, timing_summary
 
-    # each frame is timed end to end; an evenly spaced sample of them is kept (at the working
-    # resolution) for OpenCV's extraction-only time, measured after the run (summary.json)
+    # each frame is timed end to end; on an evenly spaced sample of them OpenCV's
+    # extraction-only time is measured too, each right after its frame (summary.json)
     start = len(results)
     expected = source.expected_count()
+    extractor = models.encoder.extractor if models.encoder.uses_words else None
     clock = FrameClock(lambda frame: models.encoder.load_image(frame.load())[0],
-                       total=None if expected is None else expected - start)
+                       total=None if expected is None else expected - start,
+                       baseline=None if extractor is None else ExtractionTimer(extractor))
     # a resumed run re-reads the frames before the checkpoint for their names only (no decoding)
     encode = encode_frames
     if adapt_after:  # words and raw descriptors: the adaptation binarises them with its current models
@@ -234,15 +236,13 @@ def run(args) -> int:
     n_skip = sum(is_skipped(r) for r in results)
     from ...evaluation.report import write_json
 
-    extractor = models.encoder.extractor if models.encoder.uses_words else None
     summary = {
         "n_frames": len(results), "n_accepted": int(n_acc), "n_skipped": int(n_skip),
         "extractor": None if extractor is None else extractor.name,
         "max_side": models.encoder.max_side, "variant": cfg["fabmap"]["variant"],
         "geometric_verification": bool(gv), "resumed_at_frame": start,
         "models": models.source, "adaptation": adaptation,
-        **timing_summary(clock.seconds, [] if extractor is None else
-                         time_extraction(extractor, clock.sample.values())),
+        **timing_summary(clock.seconds, list(clock.baseline_seconds.values())),
     }
     write_json(out / "summary.json", summary)
     if getattr(args, "json", False):
