@@ -35,7 +35,7 @@ def add_parser(sub) -> None:
                     "on observation matrices",
         description="Images: process them in sorted-name order as one online sequence (detections.csv, "
                     "map.npz, and summary.json: frames_per_second, ms_per_frame end to end, and "
-                    "extract_ms_per_frame, OpenCV's extraction alone on up to 50 of the same frames); a video file or a ROS 1 / ROS 2 / MCAP bag (--topic) is read frame by frame "
+                    "extract_ms_per_frame, OpenCV's extraction alone on up to 50 of the same frames, each timed right after it); a video file or a ROS 1 / ROS 2 / MCAP bag (--topic) is read frame by frame "
                     "the same way, its frames named frame_000123 and their timestamps in detections.csv. "
                     "Observation matrices (--observations TEST.npy|.npz|.yml): openFABMAP's "
                     "batch mode, each row compared with the new place and all earlier rows, then added "
