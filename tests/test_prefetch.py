@@ -149,3 +149,46 @@ def test_fabplace_run_gives_the_same_detections_with_and_without_prefetching(tmp
             rows.append(list(csv.DictReader(f)))
     assert rows[0] == rows[1] and len(rows[0]) == 24
     assert any(r["accepted"] == "True" for r in rows[0])  # loop closures happened
+
+
+def test_the_prefetch_setting_is_not_part_of_a_runs_fingerprint():
+    """It changes the speed, never the results: a run may resume with another value (and a
+    checkpoint made before the key existed still matches), while a decisive key still counts."""
+    from fabplace.config import resolve_config
+    from fabplace.evaluation.protocol import run_fingerprint
+
+    models = load_models(None, "default")
+    paths = sorted(DEMO.glob("*.png"))[:3]
+    base = run_fingerprint(paths, models, resolve_config([]))
+    assert run_fingerprint(paths, models, resolve_config(["image.prefetch=0"])) == base
+    old = resolve_config([])
+    del old["image"]["prefetch"]
+    assert run_fingerprint(paths, models, old) == base
+    assert run_fingerprint(paths, models, resolve_config(["image.max_side=800"]))["config"] != base["config"]
+
+
+class _Crash(Exception):
+    pass
+
+
+def test_a_run_resumes_with_another_prefetch_and_ends_as_one_run(tmp_path, monkeypatch):
+    from fabplace.loop_closure import LoopClosureDetector
+
+    (tmp_path / "frames").mkdir()
+    folder = demo_revisit_folder(tmp_path / "frames", 8)
+    ref, out = tmp_path / "ref", tmp_path / "out"
+    common = ["--window", "3", "-q", "--checkpoint-every", "4"]
+    assert main(["run", str(folder), "--out", str(ref), *common]) == 0
+    original = LoopClosureDetector.process
+
+    def process(self, *a, frame_id=None, **kw):  # the run dies at frame 10
+        if frame_id == 10:
+            raise _Crash("killed")
+        return original(self, *a, frame_id=frame_id, **kw)
+
+    monkeypatch.setattr(LoopClosureDetector, "process", process)
+    with pytest.raises(_Crash):
+        main(["run", str(folder), "--out", str(out), *common, "--set", "image.prefetch=0"])
+    monkeypatch.undo()
+    assert main(["run", str(folder), "--out", str(out), *common, "--resume", "--set", "image.prefetch=2"]) == 0
+    assert (out / "detections.csv").read_bytes() == (ref / "detections.csv").read_bytes()

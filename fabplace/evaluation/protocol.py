@@ -413,6 +413,11 @@ _RESULT_COLUMNS = {
 FINGERPRINT_SCHEME = 2
 
 
+#: (section, key) of configuration settings that do not change a run's results, only its
+#: speed: :func:`run_fingerprint` leaves them out (tests/test_prefetch.py).
+SPEED_ONLY_SETTINGS = frozenset({("image", "prefetch")})
+
+
 def run_fingerprint(images: Sequence, models, config: dict) -> dict[str, Any]:
     """What a checkpoint of an online run belongs to: the images, the models, the configuration.
 
@@ -429,7 +434,8 @@ def run_fingerprint(images: Sequence, models, config: dict) -> dict[str, Any]:
     -------
     dict
         JSON-serialisable: ``scheme`` (:data:`FINGERPRINT_SCHEME`), ``n_images``,
-        ``first_image``, ``last_image`` and SHA-256 digests ``images``, ``models`` and ``config``.
+        ``first_image``, ``last_image`` and SHA-256 digests ``images``, ``models`` and ``config``
+        (without :data:`SPEED_ONLY_SETTINGS`).
     """
     names = [Path(p).name for p in images]
     h = hashlib.sha256()
@@ -447,12 +453,16 @@ def run_fingerprint(images: Sequence, models, config: dict) -> dict[str, Any]:
     def digest(text: str) -> str:
         return hashlib.sha256(text.encode("utf-8")).hexdigest()
 
+    # settings that change how fast a run goes, never what it finds, are left out: a run may
+    # resume with another value (and checkpoints made before such a key existed still match)
+    decisive = {section: {k: v for k, v in values.items() if (section, k) not in SPEED_ONLY_SETTINGS}
+                if isinstance(values, dict) else values for section, values in config.items()}
     return {
         "scheme": FINGERPRINT_SCHEME,
         "n_images": len(names), "first_image": names[0] if names else None,
         "last_image": names[-1] if names else None,
         "images": digest("\n".join(names)), "models": h.hexdigest(),
-        "config": digest(json.dumps(config, sort_keys=True, default=str)),
+        "config": digest(json.dumps(decisive, sort_keys=True, default=str)),
     }
 
 
