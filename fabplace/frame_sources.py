@@ -294,7 +294,9 @@ def _video_seconds(cap) -> float:
 
 def _bgr_to_rgb(image: np.ndarray) -> np.ndarray:
     if image.ndim == 3 and image.shape[2] >= 3:
-        return np.ascontiguousarray(image[:, :, 2::-1])  # BGR(A) -> RGB, alpha dropped
+        from .images import bgr_to_rgb  # here, not at import: images imports OpenCV
+
+        return bgr_to_rgb(image)  # BGR(A) -> RGB, alpha dropped
     return np.ascontiguousarray(image[:, :, 0] if image.ndim == 3 else image)
 
 

@@ -37,6 +37,7 @@ __all__ = [
     "DEFAULT_MAX_SIDE",
     "ImageDtypeError",
     "ImageInfo",
+    "bgr_to_rgb",
     "check_max_side",
     "read_image",
     "read_image_info",
@@ -252,6 +253,25 @@ def _decode(buf: np.ndarray, path: Path, max_side: int) -> tuple[np.ndarray, tup
     return image, tuple(int(x) for x in image.shape[:2]), 1
 
 
+def bgr_to_rgb(image: np.ndarray) -> np.ndarray:
+    """OpenCV's channel order to fabplace's: BGR(A) -> RGB, an alpha channel dropped.
+
+    Parameters
+    ----------
+    image : ndarray, shape (H, W, C), C >= 3
+        Any dtype: the depths ``cv2.cvtColor`` has kernels for (uint8, uint16, float32) with 3
+        or 4 channels go through it (a 240 x 192 frame: 0.05 ms against 0.4 ms), the others
+        (a signed or float64 TIFF, on which cvtColor raises) through numpy; the same pixels.
+
+    Returns
+    -------
+    ndarray, shape (H, W, 3), C-contiguous, same dtype
+    """
+    if image.dtype in _CVTCOLOR_DEPTHS and image.shape[2] in (3, 4):
+        return cv2.cvtColor(image, cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB)
+    return np.ascontiguousarray(image[:, :, 2::-1])
+
+
 def read_image_info(path: str | os.PathLike, *, max_side: int | None = DEFAULT_MAX_SIDE
                     ) -> tuple[np.ndarray, ImageInfo]:
     """Read an image file at a bounded working resolution, and say how it was read.
@@ -303,14 +323,8 @@ def read_image_info(path: str | os.PathLike, *, max_side: int | None = DEFAULT_M
     if image.ndim == 3 and image.shape[2] in (3, 4):
         # BGR(A) -> RGB by reversing the first three channels (alpha dropped): unlike
         # cv2.cvtColor this works for every depth a file can hold (a signed or float64 TIFF
-        # made cvtColor raise cv2.error); as_image then accepts or refuses the dtype. The
-        # depths cvtColor has kernels for go through it: the same pixels, ~8x faster (a
-        # 240 x 192 PNG: 0.05 ms against 0.4 ms for numpy's strided copy)
-        if image.dtype in _CVTCOLOR_DEPTHS:
-            code = cv2.COLOR_BGR2RGB if image.shape[2] == 3 else cv2.COLOR_BGRA2RGB
-            image = cv2.cvtColor(image, code)
-        else:
-            image = np.ascontiguousarray(image[:, :, 2::-1])
+        # made cvtColor raise cv2.error); as_image then accepts or refuses the dtype
+        image = bgr_to_rgb(image)
     if max_side and max(stored) > max_side:
         th, tw = _target_shape(stored[0], stored[1], max_side)
         if image.shape[:2] != (th, tw):
