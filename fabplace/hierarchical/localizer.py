@@ -154,27 +154,9 @@ def calibrate_gap_ratio(cm: CompactMap, *, miss_rate=0.1, n_samples=500, random_
     float >= 1
         1.0 for a map with one cluster or one assigned image.
     """
-    miss_rate = float(miss_rate)
-    if not 0.0 < miss_rate < 1.0:
-        raise ValueError(f"miss_rate must be in (0, 1); got {miss_rate!r}")
-    if isinstance(n_samples, (bool, np.bool_)) or not isinstance(n_samples, numbers.Integral) \
-            or n_samples < 1:
-        raise ValueError(f"n_samples must be an integer >= 1; got {n_samples!r}")
-    assigned = cm.indices
-    if cm.n_clusters == 1 or assigned.size < 2:
-        return 1.0
-    rng = np.random.default_rng(random_state)
-    m = min(int(n_samples), assigned.size)
-    P = np.sort(rng.choice(assigned, size=m, replace=False))
-    D_rep, match = _leave_one_out_pseudo_queries(cm, P, cm.descriptors[P])
-    rows = np.arange(m)
-    d1 = D_rep.min(axis=1)
-    d_match = D_rep[rows, cm.labels[match]]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        ratio = np.where(d_match <= d1, 1.0, d_match / d1)  # d1 = 0 < d_match: inf
-    q = float(np.quantile(ratio, 1.0 - miss_rate, method="higher"))
-    logger.debug("gap ratio %.4g from %d pseudo-queries (miss rate %.3g)", q, m, miss_rate)
-    return max(q, 1.0)
+    # the noise-free level of the rule, in one bin: the same sampled images and quantile
+    return calibrate_gap_rule(cm, miss_rate=miss_rate, n_samples=n_samples, random_state=random_state,
+                              noise_levels=(0.0,), n_bins=1).max_ratio
 
 
 #: Noise levels of :func:`calibrate_gap_rule`'s pseudo-queries, in units of the map's own
@@ -266,15 +248,13 @@ def calibrate_gap_rule(cm: CompactMap, *, miss_rate=0.1, n_samples=500, random_s
     X = cm.descriptors
     XP = X[P]
     rows = np.arange(m)
+    nearest = _nearest_other(XP, P, X, assigned, cm.metric)  # each sampled image's nearest other
+    spacing = float(np.median(np.linalg.norm(X[nearest] - XP, axis=1))) / np.sqrt(X.shape[1])
     t_all, need_all = [], []
-    spacing = None
     for level in levels:
         if level == 0.0:
-            D_rep, match = _leave_one_out_pseudo_queries(cm, P, XP)
+            D_rep, match = _leave_one_out_distances(cm, P, XP), nearest
         else:
-            if spacing is None:
-                nearest = _nearest_other(XP, P, X, assigned, cm.metric)
-                spacing = float(np.median(np.linalg.norm(X[nearest] - XP, axis=1))) / np.sqrt(X.shape[1])
             Qn = XP + rng.normal(0.0, level * spacing, XP.shape)
             match = _nearest_other(Qn, np.full(m, -1), X, assigned, cm.metric)  # nothing excluded
             D_rep = pairwise_distances(Qn, cm.representatives, cm.metric)
@@ -300,11 +280,10 @@ def calibrate_gap_rule(cm: CompactMap, *, miss_rate=0.1, n_samples=500, random_s
     return GapRule(edges, ratios)
 
 
-def _leave_one_out_pseudo_queries(cm: CompactMap, P, XP):
-    """(D_rep, match) of map images ``P`` (descriptors ``XP``) standing in for queries: each
-    one's nearest other map image, and its distances to the representatives with its own
-    cluster's recomputed without it (a query is not in the map)."""
-    match = _nearest_other(XP, P, cm.descriptors, cm.indices, cm.metric)
+def _leave_one_out_distances(cm: CompactMap, P, XP):
+    """Distances (len(P), n_c) from map images ``P`` (descriptors ``XP``), standing in for
+    queries, to the representatives, each one's own cluster's recomputed without it (a query
+    is not in the map)."""
     D_rep = pairwise_distances(XP, cm.representatives, cm.metric)
     own = cm.labels[P]
     n_own = cm.cluster_sizes[own]
@@ -314,7 +293,7 @@ def _leave_one_out_pseudo_queries(cm: CompactMap, P, XP):
     D_rep[rows[multi], own[multi]] = np.diagonal(pairwise_distances(XP[multi], loo, cm.metric)) \
         if multi.any() else np.zeros(0)
     D_rep[rows[~multi], own[~multi]] = np.inf  # a singleton without its image is empty
-    return D_rep, match
+    return D_rep
 
 
 def _nearest_other(XP, P, X, assigned, metric, block=2_000_000):
