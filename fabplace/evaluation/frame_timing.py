@@ -106,16 +106,8 @@ def time_extraction(extractor, images: Iterable[np.ndarray]) -> np.ndarray:
     -------
     ndarray of float64, shape (n_images,)
     """
-    detector = opencv_detector(extractor)
-    greys = [detector_input(extractor, img) for img in images]
-    if greys:
-        detector.detectAndCompute(greys[0], None)
-    out = np.empty(len(greys))
-    for k, grey in enumerate(greys):
-        t0 = time.perf_counter()
-        detector.detectAndCompute(grey, None)
-        out[k] = time.perf_counter() - t0
-    return out
+    timer = ExtractionTimer(extractor)
+    return np.array([timer(img) for img in images], dtype=np.float64)
 
 
 class ExtractionTimer:
