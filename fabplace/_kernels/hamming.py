@@ -100,10 +100,24 @@ _distances_to_all = jit(_distances_to_all)
 # with ties to the lowest index, and a branch-free min over a stream of centres vectorises
 # (VPOPCNTQ where the CPU has it). Two query rows share each pass over the centres, so every
 # centre word is loaded once for both. 1000 x 1500 words: 0.51 ms against 1.65 ms for the
-# general loop below (same answers; tests/test_hamming_kernels.py).
+# general loop below (same answers; tests/test_orb_speed.py).
 _KEY_SHIFT = np.uint64(32)
 _KEY_LOW = np.uint64(0xFFFFFFFF)
 _KEY_MAX = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+def _keys_256(X, i, r, c0, c1, c2, c3, j):
+    """The keys ``d << 32 | j`` of rows ``i`` and ``r`` of X against centre ``j``."""
+    a0, a1, a2, a3 = c0[j], c1[j], c2[j], c3[j]
+    jj = np.uint64(j)
+    dx = (_popcount64(X[i, 0] ^ a0) + _popcount64(X[i, 1] ^ a1) + _popcount64(X[i, 2] ^ a2)
+          + _popcount64(X[i, 3] ^ a3))
+    dy = (_popcount64(X[r, 0] ^ a0) + _popcount64(X[r, 1] ^ a1) + _popcount64(X[r, 2] ^ a2)
+          + _popcount64(X[r, 3] ^ a3))
+    return (dx << _KEY_SHIFT) | jj, (dy << _KEY_SHIFT) | jj
+
+
+_keys_256 = jit(_keys_256)
 
 
 def _nearest_rows_256(X, lo, hi, Ct, labels, dists):
@@ -116,17 +130,12 @@ def _nearest_rows_256(X, lo, hi, Ct, labels, dists):
     i = lo
     while i < hi:
         r = min(i + 1, hi - 1)  # the second row of the pass (the first again at an odd end)
-        x0, x1, x2, x3 = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
-        y0, y1, y2, y3 = X[r, 0], X[r, 1], X[r, 2], X[r, 3]
         bx = _KEY_MAX
         by = _KEY_MAX
         for j in range(k):
-            a0, a1, a2, a3 = c0[j], c1[j], c2[j], c3[j]
-            jj = np.uint64(j)
-            dx = _popcount64(x0 ^ a0) + _popcount64(x1 ^ a1) + _popcount64(x2 ^ a2) + _popcount64(x3 ^ a3)
-            dy = _popcount64(y0 ^ a0) + _popcount64(y1 ^ a1) + _popcount64(y2 ^ a2) + _popcount64(y3 ^ a3)
-            bx = min(bx, (dx << _KEY_SHIFT) | jj)
-            by = min(by, (dy << _KEY_SHIFT) | jj)
+            kx, ky = _keys_256(X, i, r, c0, c1, c2, c3, j)
+            bx = min(bx, kx)
+            by = min(by, ky)
         labels[i] = np.int64(bx & _KEY_LOW)
         dists[i] = np.int64(bx >> _KEY_SHIFT)
         labels[r] = np.int64(by & _KEY_LOW)
@@ -157,17 +166,10 @@ def _two_nearest_rows_256(X, Ct, best, d1, d2):
     i = 0
     while i < n:
         r = min(i + 1, n - 1)
-        x0, x1, x2, x3 = X[i, 0], X[i, 1], X[i, 2], X[i, 3]
-        y0, y1, y2, y3 = X[r, 0], X[r, 1], X[r, 2], X[r, 3]
         bx = _KEY_MAX
         by = _KEY_MAX
         for j in range(k):
-            a0, a1, a2, a3 = c0[j], c1[j], c2[j], c3[j]
-            jj = np.uint64(j)
-            dx = _popcount64(x0 ^ a0) + _popcount64(x1 ^ a1) + _popcount64(x2 ^ a2) + _popcount64(x3 ^ a3)
-            dy = _popcount64(y0 ^ a0) + _popcount64(y1 ^ a1) + _popcount64(y2 ^ a2) + _popcount64(y3 ^ a3)
-            kx = (dx << _KEY_SHIFT) | jj
-            ky = (dy << _KEY_SHIFT) | jj
+            kx, ky = _keys_256(X, i, r, c0, c1, c2, c3, j)
             keys_x[j] = kx
             keys_y[j] = ky
             bx = min(bx, kx)
@@ -189,7 +191,6 @@ def _two_nearest_rows_256(X, Ct, best, d1, d2):
 
 
 _two_nearest_rows_256 = jit(_two_nearest_rows_256)
-
 
 
 def _hamming_nearest(X, C, labels, dists):
@@ -364,4 +365,3 @@ def _kmeanspp_hamming(X, k, first, uniforms):
 
 
 _kmeanspp_hamming = jit(_kmeanspp_hamming)
-
